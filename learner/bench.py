@@ -50,6 +50,7 @@ from learner.bench_steps import (
     step_pairs,
     step_section,
 )
+from learner.learner import flush_denormals
 
 COMMAND = "bench"
 HELP = (
@@ -363,7 +364,8 @@ def main(cfg: BenchConfig) -> Path:
     if cfg.torch_threads is not None:
         torch.set_num_threads(cfg.torch_threads)
     try:
-        return _run(cfg, out_path, counts, sizes, total)
+        with flush_denormals():
+            return _run(cfg, out_path, counts, sizes, total)
     finally:
         torch.set_num_threads(threads)
 

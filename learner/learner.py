@@ -8,7 +8,9 @@ released by :meth:`Learner.update`.
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,6 +30,22 @@ def resolve_device(name: str) -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"train.device={name!r} but CUDA is not available")
     return torch.device(name)
+
+
+@contextlib.contextmanager
+def flush_denormals() -> Iterator[None]:
+    """Flush denormal floats to zero on the CPU while the block runs (off after).
+
+    DISK's logits span hundreds of units, so its softmax gradients underflow into
+    denormals, which CPUs process far slower: measured at 240x320, the backward
+    pass took 3.8 s with them and 2.1 s flushed (SuperPoint: no change). Nothing
+    the learner computes is that small on purpose.
+    """
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
 
 
 def image_to_tensor(image: np.ndarray, device: torch.device) -> torch.Tensor:

@@ -26,7 +26,7 @@ from common.data.errors import BadInputError
 from common.models.registry import build_backbone, export_backbone
 from common.types import Pair, RolloutResult
 from learner.blackbox import BlackBox, make_blackbox, peak_rss_mb
-from learner.learner import Learner, resolve_device
+from learner.learner import Learner, flush_denormals, resolve_device
 from rollout.worker import summarize
 
 CHECKPOINT = "checkpoints/last.pt"
@@ -145,6 +145,7 @@ class Runtime:
         tc = config.train
         self.started_ray = False
         self.validator = None
+        self.torch_threads = torch.get_num_threads()
         if tc.workers > 0:
             from rollout.actor import start_ray  # Ray only at the edge
 
@@ -173,6 +174,7 @@ class Runtime:
             self.validator.close()
         if self.own_blackbox:
             self.blackbox.close()
+        torch.set_num_threads(self.torch_threads)
         if self.started_ray:
             import ray
 
@@ -216,7 +218,8 @@ def main(
     dashboard = Dashboard(config, run_dir)
     runtime = Runtime(config, blackbox)
     try:
-        _loop(config, learner, stream, runtime, run_dir, metrics_path, dashboard)
+        with flush_denormals():
+            _loop(config, learner, stream, runtime, run_dir, metrics_path, dashboard)
     finally:
         runtime.close()
         dashboard.close()

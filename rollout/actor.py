@@ -63,9 +63,14 @@ class EvaluatorActor:
     (wraps :class:`rollout.evaluator.ValidationWorker`)."""
 
     def __init__(self, config: Config) -> None:
+        import torch
+
         from rollout.evaluator import ValidationWorker
 
-        self.worker = ValidationWorker(config)
+        # Forward passes only; DISK's large logits leave denormal floats, which
+        # CPUs handle far slower than normal ones.
+        torch.set_flush_denormal(True)
+        self.worker = ValidationWorker(config, limit_threads=True)
 
     def evaluate(self, state: dict, version: int) -> dict:
         return self.worker.evaluate(state, version)

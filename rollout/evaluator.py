@@ -26,8 +26,11 @@ def numpy_state_dict(module: torch.nn.Module) -> dict[str, np.ndarray]:
 class ValidationWorker:
     """Validates broadcast weights on the held-out split of ``config.data``."""
 
-    def __init__(self, config: Config) -> None:
-        torch.set_num_threads(1)
+    def __init__(self, config: Config, limit_threads: bool = False) -> None:
+        # Only the actor owns its process; in-process (InlineValidator) the
+        # learner's thread count must stay as it is.
+        if limit_threads:
+            torch.set_num_threads(1)
         self.config = config
         model, _ = build_backbone(config.model)
         self.model = model.eval()

@@ -228,3 +228,31 @@ def test_installed_rfp_script_exits_zero(tmp_path):
     )
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "script" / "checkpoints" / "last.pt").is_file()
+
+
+def _denormals_flushed() -> bool:
+    # 1e-40 is below float32's smallest normal number (1.2e-38).
+    return float(torch.tensor(1e-40) * 1.0) == 0.0
+
+
+def test_training_leaves_the_process_thread_settings_alone(tmp_path):
+    """In-process validation must not pin the learner's process to one thread (its
+    worker used to), and the denormal flush is on only while training."""
+    threads = max(2, torch.get_num_threads())
+    torch.set_num_threads(threads)
+    seen = {}
+    original = train._loop
+
+    def spy(*args, **kwargs):
+        seen["flushed"] = _denormals_flushed()
+        original(*args, **kwargs)
+        seen["threads"] = torch.get_num_threads()
+
+    train._loop = spy
+    try:
+        train.main(_config(tmp_path, "train.iterations=2", "train.val_every=1"))
+    finally:
+        train._loop = original
+    assert seen == {"flushed": True, "threads": threads}
+    assert torch.get_num_threads() == threads
+    assert not _denormals_flushed()
