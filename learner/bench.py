@@ -44,6 +44,7 @@ from learner.bench_parts import (
     parse_size,
     synthetic_correspondences,
 )
+from learner.bench_processes import ProcessPool
 from learner.bench_steps import (
     learner_section,
     reference_section,
@@ -258,6 +259,20 @@ def rollout_section(cfg: BenchConfig, counts: list[int], bar) -> tuple[dict, dic
     ]
     for n, pool in pools.items():
         pool.run(tasks[:n])  # imports and first calls, untimed
+    plain = {n: ProcessPool(ecfg, n) for n in counts}
+    try:
+        for n, pool in plain.items():
+            pool.run(tasks[:n])
+        out, pools = _timed_sets(cfg, counts, pools, plain, tasks, bar)
+    finally:
+        for pool in plain.values():
+            pool.close()
+    return out, pools
+
+
+def _timed_sets(cfg, counts, pools, plain, tasks, bar) -> tuple[dict, dict]:
+    runs = len(tasks)
+    plain_walls = {n: [] for n in counts}
     walls = {n: [] for n in counts}
     cores = {n: [] for n in counts}
     run_times: dict[int, list[float]] = {n: [] for n in counts}
@@ -276,7 +291,19 @@ def rollout_section(cfg: BenchConfig, counts: list[int], bar) -> tuple[dict, dic
             run_times[n].extend(r.time_s for r in results)
             if n == 1:
                 overhead_in_sets.append(wall - pools[n].stats.busy_s[0])
+            # The same runs in plain processes right after: the hardware's share.
+            plain_walls[n].append(plain[n].run(tasks))
             bar.update(1)
+    plain_base = runs / float(np.median(plain_walls[counts[0]]))
+    plain_rows = [
+        {
+            "processes": n,
+            "runs_per_s": runs / float(np.median(plain_walls[n])),
+            "speedup": runs / float(np.median(plain_walls[n])) / plain_base,
+            "wall_s": plain_walls[n],
+        }
+        for n in counts
+    ]
     rows = []
     base = runs / float(np.median(walls[counts[0]]))
     core1 = float(np.median(cores[counts[0]])) if cores[counts[0]] else None
@@ -323,6 +350,7 @@ def rollout_section(cfg: BenchConfig, counts: list[int], bar) -> tuple[dict, dic
         "runs_per_set": runs,
         "run_median_ms": run_ms,
         "by_actors": rows,
+        "plain_processes": plain_rows,
         "ray_overhead_ms_per_call": overhead_ms,
         "ray_overhead_ms_per_call_in_sets": float(np.median(overhead_in_sets) * 1e3),
         "ray_overhead_fraction_of_run": overhead_ms / run_ms,

@@ -53,6 +53,10 @@ def markdown(report: dict) -> str:
                     _f(report["speedup_2_over_1"], 2),
                 ],
                 [
+                    "speed-up of 2 plain processes over 1 (no Ray: the machine)",
+                    _f(report["hardware_speedup_2_over_1"], 2),
+                ],
+                [
                     "reference loop s/step over ours (B=1, actors)",
                     _f(report["ratio_vs_reference_loop"], 2),
                 ],
@@ -125,6 +129,16 @@ def markdown(report: dict) -> str:
         ],
     )
     out += [
+        "",
+        "The same runs in plain processes (no Ray, one thread each), timed right "
+        "after each actor set: "
+        + ", ".join(
+            f"{r['processes']} process(es) {r['runs_per_s']:.2f} runs/s "
+            f"(speed-up {r['speedup']:.2f})"
+            for r in ro["plain_processes"]
+        )
+        + ". Their speed-up is what this machine gives parallel work; the actors' "
+        "is measured against it.",
         "",
         f"Ray overhead per call: {ro['ray_overhead_ms_per_call']:.2f} ms "
         f"({ro['ray_overhead_fraction_of_run']:.2%} of one run, "
@@ -227,6 +241,7 @@ def markdown(report: dict) -> str:
 def headline(report: dict, counts: list[int], paper_step_s) -> dict:
     """The figures issue 7 asks for, from the sections."""
     by_n = {r["actors"]: r for r in report["rollout"]["by_actors"]}
+    plain = {r["processes"]: r for r in report["rollout"]["plain_processes"]}
     steps = {(r["mode"], r["batch_size"]): r for r in report["step"]}
     B = max(b for _, b in steps)
     ours_1 = steps[("distributed", 1)]
@@ -234,6 +249,8 @@ def headline(report: dict, counts: list[int], paper_step_s) -> dict:
     ref = report["reference"]["step_s"]
     return {
         "speedup_2_over_1": by_n[2]["speedup"] if 2 in by_n else None,
+        # Two plain processes (no Ray) on the same runs: the machine's ceiling.
+        "hardware_speedup_2_over_1": plain[2]["speedup"] if 2 in plain else None,
         "ratio_vs_reference_loop": ref / ours_1["step_s"],
         "ratio_vs_reference_loop_per_pair": ref / ours_b["per_pair_s"],
         "step_over_bound": ours_b["step_over_bound"],

@@ -104,6 +104,17 @@ def test_rollout_throughput_is_consistent_with_its_wall_times(report):
             assert r["efficiency_per_core"] == pytest.approx(per_core)
     assert by_n[1]["speedup"] == pytest.approx(1.0)
     assert report[0]["speedup_2_over_1"] == pytest.approx(by_n[2]["speedup"])
+    plain = {r["processes"]: r for r in ro["plain_processes"]}
+    assert sorted(plain) == [1, 2]
+    for r in plain.values():
+        assert len(r["wall_s"]) == len(by_n[1]["wall_s"])
+        assert r["runs_per_s"] == pytest.approx(
+            ro["runs_per_set"] / np.median(r["wall_s"])
+        )
+    assert plain[2]["speedup"] == pytest.approx(
+        plain[2]["runs_per_s"] / plain[1]["runs_per_s"]
+    )
+    assert report[0]["hardware_speedup_2_over_1"] == plain[2]["speedup"]
     assert _positive(ro["run_median_ms"]) and ro["ray_overhead_ms_per_call"] > 0
 
 
