@@ -13,34 +13,29 @@ from __future__ import annotations
 import multiprocessing
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 
 from common.config import EstimatorConfig
 from common.types import RolloutTask
 
-_WORKER = None
 
-
-def _init(cfg: EstimatorConfig) -> None:
-    global _WORKER
+def _serve(cfg: EstimatorConfig, inbox, outbox) -> None:
     from rollout.worker import RolloutWorker
 
-    _WORKER = RolloutWorker(cfg, limit_threads=True)
-
-
-def _run_chunk(tasks: list[RolloutTask], start_at: float) -> tuple[int, float, float]:
-    # Start together: the first process would otherwise run alone while the
-    # second is still being handed its chunk.
-    while time.time() < start_at:
-        time.sleep(0.001)
-    t0 = time.time()
-    for task in tasks:
-        _WORKER.run_one(task)
-    return os.getpid(), t0, time.time()
+    worker = RolloutWorker(cfg, limit_threads=True)
+    for tasks, start_at in iter(inbox.get, None):
+        # Start together: the first process would otherwise run alone while the
+        # second is still being handed its chunk.
+        while time.time() < start_at:
+            time.sleep(0.001)
+        t0 = time.time()
+        for task in tasks:
+            worker.run_one(task)
+        outbox.put((os.getpid(), t0, time.time()))
 
 
 class ProcessPool:
-    """``n`` plain processes that run a task list split into ``n`` chunks.
+    """``n`` plain processes, each with its own inbox, that run a task list split
+    into ``n`` chunks (chunk ``i`` in process ``i``).
 
     Args:
         cfg: the estimator, as the actors have it.
@@ -48,28 +43,30 @@ class ProcessPool:
     """
 
     def __init__(self, cfg: EstimatorConfig, n: int) -> None:
-        self.n = n
-        self.executor = ProcessPoolExecutor(
-            n,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_init,
-            initargs=(cfg,),
-        )
+        context = multiprocessing.get_context("spawn")
+        self.outbox = context.Queue()
+        self.inboxes = [context.Queue() for _ in range(n)]
+        self.processes = [
+            context.Process(target=_serve, args=(cfg, q, self.outbox), daemon=True)
+            for q in self.inboxes
+        ]
+        for p in self.processes:
+            p.start()
 
     def run(self, tasks: list[RolloutTask]) -> float:
-        """Wall seconds from the first chunk's start to the last chunk's end.
-
-        Raises RuntimeError when two chunks ran in the same process (then the
-        figure would not be ``n`` processes' work).
-        """
-        size = -(-len(tasks) // self.n)
+        """Wall seconds from the first chunk's start to the last chunk's end."""
+        size = -(-len(tasks) // len(self.inboxes))
         chunks = [tasks[i : i + size] for i in range(0, len(tasks), size)]
         start_at = time.time() + 0.2
-        futures = [self.executor.submit(_run_chunk, c, start_at) for c in chunks]
-        done = [f.result() for f in futures]
-        if len({pid for pid, _, _ in done}) != len(chunks):
-            raise RuntimeError("bench: two chunks ran in the same process")
+        for inbox, chunk in zip(self.inboxes, chunks, strict=False):
+            inbox.put((chunk, start_at))
+        done = [self.outbox.get(timeout=600) for _ in chunks]
         return max(end for _, _, end in done) - min(start for _, start, _ in done)
 
     def close(self) -> None:
-        self.executor.shutdown()
+        for inbox in self.inboxes:
+            inbox.put(None)
+        for p in self.processes:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
