@@ -112,6 +112,12 @@ class TrainConfig:
     micro_batch_size: int = 1
     """Pairs per micro-batch: each one's runs are dispatched as soon as it is sampled,
     so the black box works while the next micro-batch is forwarded."""
+    max_staleness: int = 0
+    """0: synchronous, exact REINFORCE. 1: the next step's pairs are sampled (with
+    the weights before this step's update) and sent to the black box while this
+    step's runs are in flight, so the actors never wait for the learner; their
+    log-probabilities are recomputed with the updated weights at backward time
+    (an extra forward pass), an off-policy gradient one update old."""
     ray_address: str | None = None
     """Ray cluster to attach to; None: RAY_ADDRESS if set (ray job submit), else a
     local instance on 127.0.0.1; ``local`` forces the local instance."""

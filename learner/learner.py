@@ -9,6 +9,7 @@ released by :meth:`Learner.update`.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -68,6 +69,22 @@ class PairSample:
     num_mnn: list[int]
     num_drawn: list[int]
     log_weights: list[torch.Tensor | None] = field(default_factory=list)
+    replay: Replay | None = None
+
+
+@dataclass
+class Replay:
+    """What a sample drawn without a graph drew, so that :meth:`Learner.rebuild`
+    can compute its log-probabilities with the weights of the step that uses it
+    (``train.max_staleness = 1``: drawn one update earlier)."""
+
+    pair: Pair
+    kpt_idx: list[torch.Tensor]  # per image: flat pixel indices (S, N)
+    mnn: list[tuple[torch.Tensor, torch.Tensor]]  # per key-point sample: idx0, idx1
+    draws: list[torch.Tensor]  # per key-point sample: (n_M, k) into its MNN list
+    # per key-point sample: NG-RANSAC's inputs m0 (K, 2), m1 (K, 2), ratio (K,),
+    # draws (n_M, k)
+    ngransac_inputs: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
 
 
 class Learner:
@@ -116,42 +133,94 @@ class Learner:
 
     # ----------------------------------------------------------------- sampling
     def sample(
-        self, pairs: list[Pair], pair_ids: list[int] | None = None
+        self,
+        pairs: list[Pair],
+        pair_ids: list[int] | None = None,
+        graph: bool = True,
+        step: int | None = None,
     ) -> tuple[list[PairSample], list[RolloutTask]]:
         """Forward the model on each pair and draw ``n_X * n_M`` runs per pair.
 
-        ``self.timings`` then holds the seconds spent in the forward passes and in
-        the rest (sampling, descriptors, MNN, match sampling, tasks).
+        ``graph=False`` keeps no autograd graph, only what was drawn (``replay``):
+        for samples whose update comes after another one (the optimiser's step
+        changes the weights in place, which a kept graph cannot survive).
+        ``step`` is the step the samples are for (seeds the runs), by default
+        the coming one. ``self.timings`` then holds the seconds spent in the
+        forward passes and in the rest (sampling, descriptors, MNN, tasks).
         """
         t0 = self._clock()
         self.timings = {"forward": 0.0, "sampling": 0.0}
         self.model.train(self.opt_features is not None)
         pair_ids = pair_ids if pair_ids is not None else list(range(len(pairs)))
+        seed_step = self.step if step is None else step
         samples, tasks = [], []
-        for pair, pid in zip(pairs, pair_ids, strict=True):
-            s, t = self._sample_pair(pair, pid)
-            samples.append(s)
-            tasks.extend(t)
+        with torch.set_grad_enabled(graph and torch.is_grad_enabled()):
+            for pair, pid in zip(pairs, pair_ids, strict=True):
+                s, t = self._sample_pair(pair, pid, seed_step, keep_replay=not graph)
+                samples.append(s)
+                tasks.extend(t)
         self.timings["sampling"] = self._clock() - t0 - self.timings["forward"]
         return samples, tasks
 
-    def _describe_samples(
-        self, image: np.ndarray, num_samples: int
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Draw key points of one image: ``kpts (S, N, 2)``, ``desc (S, N, D)`` and
-        ``log P(X)`` ``(S,)``."""
+    def rebuild(self, sample: PairSample) -> PairSample:
+        """``sample``'s log-probabilities (with graph) under the current weights:
+        the same draws, a fresh forward pass."""
+        r = sample.replay
+        if r is None:
+            return sample
+        nM = self.config.sampling.match_samples
+        logps, descs = [], []
+        for image, idx in zip((r.pair.image0, r.pair.image1), r.kpt_idx, strict=True):
+            log_density, desc_map = self._forward(image)
+            logps.append(sampling.keypoint_log_prob(log_density, idx[None])[0])
+            descs.append(self._describe(desc_map, idx, image.shape[1]))
+        logp_matches = []
+        for x, ((i0, i1), draws) in enumerate(zip(r.mnn, r.draws, strict=True)):
+            # The MNN list as drawn, with today's distances: the same formula as
+            # mutual_nearest_neighbours, so unchanged weights give the same values.
+            dist = sampling.descriptor_distances(descs[0][x], descs[1][x])[i0, i1]
+            logp_matches.append(sampling.match_log_prob(dist, draws))
+        log_weights: list[torch.Tensor | None] = []
+        for inputs in r.ngransac_inputs:
+            weights = self._ngransac_log_weights(r.pair, *inputs)
+            log_weights += [None] * nM if weights is None else list(weights)
+        return dataclasses.replace(
+            sample,
+            logp_kpts=logps[0] + logps[1],
+            logp_matches=torch.stack(logp_matches),  # (nX, nM)
+            log_weights=log_weights,
+            replay=None,
+        )
+
+    def _forward(self, image: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-pixel key-point log-density ``(1, H * W)`` and descriptor map."""
         t0 = self._clock()
-        x = image_to_tensor(image, self.device)
-        score, desc_map = self.model(x)
+        score, desc_map = self.model(image_to_tensor(image, self.device))
         self.timings["forward"] += self._clock() - t0
         logits = self.model.keypoint_logits(score, image.shape[:2])  # (1, H, W)
-        log_density = sampling.keypoint_log_density(logits)
+        return sampling.keypoint_log_density(logits), desc_map
+
+    def _describe(
+        self, desc_map: torch.Tensor, idx: torch.Tensor, width: int
+    ) -> torch.Tensor:
+        """Descriptors ``(S, N, D)`` of the key points ``idx`` ``(S, N)``."""
+        S, N = idx.shape
+        kpts = sampling.index_to_pixel(idx, width)  # (S, N, 2)
+        desc = self.model.describe(desc_map, kpts.reshape(1, -1, 2))  # (1, S * N, D)
+        return desc.view(S, N, -1)
+
+    def _describe_samples(
+        self, image: np.ndarray, num_samples: int
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Draw key points of one image: flat indices ``(S, N)``, ``kpts (S, N, 2)``,
+        ``desc (S, N, D)`` and ``log P(X)`` ``(S,)``."""
+        log_density, desc_map = self._forward(image)
         N = self.config.sampling.num_keypoints
         idx = sampling.sample_keypoints(log_density, num_samples, N, self.generator)
         logp = sampling.keypoint_log_prob(log_density, idx)[0]  # (S,)
         kpts = sampling.index_to_pixel(idx[0], image.shape[1])  # (S, N, 2)
-        desc = self.model.describe(desc_map, kpts.reshape(1, -1, 2))  # (1, S * N, D)
-        return kpts, desc.view(num_samples, N, -1), logp
+        desc = self._describe(desc_map, idx[0], image.shape[1])
+        return idx[0], kpts, desc, logp
 
     def _clock(self) -> float:
         # CUDA runs asynchronously: synchronise so forward time is not charged to
@@ -161,12 +230,13 @@ class Learner:
         return time.perf_counter()
 
     def _sample_pair(
-        self, pair: Pair, pair_id: int
+        self, pair: Pair, pair_id: int, seed_step: int, keep_replay: bool
     ) -> tuple[PairSample, list[RolloutTask]]:
         sc = self.config.sampling
         nX, nM = sc.keypoint_samples, sc.match_samples
-        kpts0, desc0, logp0 = self._describe_samples(pair.image0, nX)
-        kpts1, desc1, logp1 = self._describe_samples(pair.image1, nX)
+        idx0, kpts0, desc0, logp0 = self._describe_samples(pair.image0, nX)
+        idx1, kpts1, desc1, logp1 = self._describe_samples(pair.image1, nX)
+        replay = Replay(pair, [idx0, idx1], [], [], []) if keep_replay else None
         logp_matches, num_mnn, num_drawn, log_weights, tasks = [], [], [], [], []
         for x in range(nX):
             mnn = sampling.mutual_nearest_neighbours(desc0[x], desc1[x])
@@ -180,6 +250,10 @@ class Learner:
             ratio = mnn.ratio.detach().cpu().numpy()
             draws_np = draws.cpu().numpy()
             weights = self._ngransac_log_weights(pair, m0, m1, ratio, draws_np)
+            if replay is not None:
+                replay.mnn.append((mnn.idx0, mnn.idx1))
+                replay.draws.append(draws)
+                replay.ngransac_inputs.append((m0, m1, ratio, draws_np))
             for m in range(nM):
                 sel = draws_np[m]
                 run_id = x * nM + m
@@ -200,7 +274,7 @@ class Learner:
                             if lw is not None
                             else None
                         ),
-                        seed=self._task_seed(pair_id, run_id),
+                        seed=self._task_seed(seed_step, pair_id, run_id),
                     )
                 )
         sample = PairSample(
@@ -210,6 +284,7 @@ class Learner:
             num_mnn=num_mnn,
             num_drawn=num_drawn,
             log_weights=log_weights,
+            replay=replay,
         )
         return sample, tasks
 
@@ -238,10 +313,8 @@ class Learner:
         self.ngransac.train(self.opt_ngransac is not None)
         return self.ngransac(inputs)  # (n_M, k)
 
-    def _task_seed(self, pair_id: int, run_id: int) -> int:
-        ss = np.random.SeedSequence(
-            [self.config.train.seed, self.step, pair_id, run_id]
-        )
+    def _task_seed(self, step: int, pair_id: int, run_id: int) -> int:
+        ss = np.random.SeedSequence([self.config.train.seed, step, pair_id, run_id])
         return int(ss.generate_state(1)[0])
 
     # ------------------------------------------------------------------- update
@@ -272,7 +345,7 @@ class Learner:
         nX, nM = sc.keypoint_samples, sc.match_samples
         by_key = {(r.pair_id, r.run_id): r for r in results}
         total = torch.zeros((), device=self.device)
-        for s in samples:
+        for s in map(self.rebuild, samples):
             runs = [by_key[(s.pair_id, i)] for i in range(nX * nM)]
             losses = torch.tensor(
                 [r.loss for r in runs], dtype=torch.float32, device=self.device

@@ -22,12 +22,12 @@ from tqdm import tqdm
 
 from common.config import Config, save_config, to_dict
 from common.data import build_dataset
-from common.data.errors import BadInputError
 from common.models.registry import build_backbone, export_backbone
-from common.types import Pair, RolloutResult
-from learner.blackbox import BlackBox, make_blackbox, peak_rss_mb
+from learner.blackbox import BlackBox, make_blackbox
 from learner.learner import Learner, flush_denormals, resolve_device
-from rollout.worker import summarize
+from learner.step import PairStream, Pipeline, step_metrics, train_step
+
+__all__ = ["PairStream", "Pipeline", "main", "step_metrics", "train_step"]
 
 CHECKPOINT = "checkpoints/last.pt"
 
@@ -44,68 +44,6 @@ def atomic_save(obj: object, path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
-
-
-class PairStream:
-    """Deterministic, resumable stream of training pairs; bad pairs are skipped.
-
-    The order is a fresh permutation per epoch from ``(seed, epoch)``, so the
-    position in the stream (``cursor``) is all a checkpoint needs to continue it.
-    """
-
-    def __init__(self, dataset, seed: int, cursor: int = 0) -> None:
-        if len(dataset) == 0:
-            raise ValueError("the training dataset has no pairs")
-        self.dataset = dataset
-        self.seed = seed
-        self.cursor = cursor
-        self.skipped = 0
-        self.skip_reasons: list[str] = []
-
-    def _index(self, position: int) -> int:
-        n = len(self.dataset)
-        epoch, offset = divmod(position, n)
-        perm = np.random.default_rng([self.seed, epoch]).permutation(n)
-        return int(perm[offset])
-
-    def next_batch(self, batch_size: int) -> tuple[list[Pair], list[int]]:
-        pairs, ids = [], []
-        misses = 0
-        while len(pairs) < batch_size:
-            idx = self._index(self.cursor)
-            self.cursor += 1
-            try:
-                pairs.append(self.dataset[idx])
-                ids.append(idx)
-                misses = 0
-            except BadInputError as e:
-                # A bad pair costs that pair only: count it, say why, keep training.
-                self.skipped += 1
-                self.skip_reasons.append(str(e))
-                misses += 1
-                if misses >= len(self.dataset):
-                    raise ValueError(
-                        f"every training pair is unreadable; last error: {e}"
-                    ) from e
-        return pairs, ids
-
-
-def step_metrics(results: list[RolloutResult]) -> dict[str, float]:
-    """Scalars of one step's runs (names namespaced for the dashboards)."""
-    summary = summarize(results)
-    reasons = summary.pop("failure_reasons", {})
-    out = {f"train/{k}": v for k, v in summary.items() if k != "runs"}
-    # One scalar per failure reason, so dashboards can plot why runs fail.
-    out.update({f"rollout/failures/{k}": float(v) for k, v in reasons.items()})
-    out["rollout/runs"] = float(len(results))
-    out["rollout/inlier_ratio"] = float(
-        np.mean([r.num_inliers / max(len(r.inliers), 1) for r in results])
-    )
-    out["rollout/gt_inlier_ratio"] = float(
-        np.mean([r.gt_inlier_ratio for r in results])
-    )
-    out["rollout/blackbox_time_mean"] = float(np.mean([r.time_s for r in results]))
-    return out
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
@@ -185,6 +123,10 @@ def main(
     config: Config, resume: bool = False, blackbox: BlackBox | None = None
 ) -> Path:
     """Train; returns the run directory. ``resume`` continues from its checkpoint."""
+    if config.train.max_staleness not in (0, 1):
+        raise ValueError(
+            f"train.max_staleness: 0 or 1, got {config.train.max_staleness}"
+        )
     run_dir = make_run_dir(config)
     ckpt_path = run_dir / CHECKPOINT
     if resume and not ckpt_path.exists():
@@ -244,83 +186,6 @@ def _checkpoint(learner: Learner, stream: PairStream, config: Config, run_dir: P
     )
 
 
-def train_step(
-    config: Config,
-    learner: Learner,
-    stream: PairStream,
-    blackbox,
-    errors: list[float] | None = None,
-):
-    """One optimiser step over ``batch_size`` pairs in micro-batches; ``errors``
-    (if given) receives each run's pose error (for the dashboard's histograms).
-
-    Each micro-batch's runs go to the black box as soon as it is sampled, so the
-    actors work while the next one is forwarded; each is backpropagated when its
-    runs are back and its graph freed, and the optimiser steps once, after all of
-    them (no graph is ever held across ``optimizer.step()``).
-    """
-    tc = config.train
-    t0 = time.perf_counter()
-    pairs, ids = stream.next_batch(tc.batch_size)
-    t1 = time.perf_counter()
-    learner.zero_grad()
-    inflight, forward, sampling_time = [], 0.0, 0.0
-    for i in range(0, len(pairs), tc.micro_batch_size):
-        samples, tasks = learner.sample(
-            pairs[i : i + tc.micro_batch_size], ids[i : i + tc.micro_batch_size]
-        )
-        forward += learner.timings["forward"]
-        sampling_time += learner.timings["sampling"]
-        inflight.append((samples, blackbox.submit(tasks)))
-    t2 = time.perf_counter()
-    results_all, wait, backward, parts = [], 0.0, 0.0, []
-    for samples, handle in inflight:
-        tw = time.perf_counter()
-        results = blackbox.gather(handle)
-        tb = time.perf_counter()
-        parts.append(learner.backward(samples, results))
-        backward += time.perf_counter() - tb
-        wait += tb - tw
-        results_all.extend(results)
-    if errors is not None:
-        errors.extend(max(r.err_R, r.err_t) for r in results_all)
-    version = learner.policy_version
-    tb = time.perf_counter()
-    metrics = learner.optimizer_step()
-    t4 = time.perf_counter()
-    for key in parts[0]:
-        metrics[key] = float(np.mean([p[key] for p in parts]))
-    metrics.update(step_metrics(results_all))
-    metrics["rollout/staleness_max"] = float(
-        max(version - r.policy_version for r in results_all)
-    )
-    metrics.update(
-        {
-            "system/data_time": t1 - t0,
-            "system/forward_sampling_time": t2 - t1,
-            "system/forward_time": forward,
-            "system/sampling_time": sampling_time,
-            "system/wait_time": wait,
-            "system/backward_time": backward + (t4 - tb),
-            "system/step_time": t4 - t0,
-            "system/runs_per_s": len(results_all) / max(t4 - t0, 1e-9),
-            "system/pairs_per_s": len(pairs) / max(t4 - t0, 1e-9),
-            "train/skipped_pairs": float(stream.skipped),
-            "learner/policy_version": float(learner.policy_version),
-            "system/learner_peak_rss_mb": peak_rss_mb(),
-        }
-    )
-    stats = getattr(blackbox, "stats", None)
-    if stats is not None:
-        metrics["rollout/actor_restarts"] = float(stats.restarts)
-        metrics["rollout/resubmitted_runs"] = float(stats.resubmitted)
-        if stats.busy_s and wait > 0:
-            # Busy time of each actor over the step's wall time since dispatch.
-            span = t4 - t1
-            metrics["rollout/actor_utilisation"] = float(np.mean(stats.busy_s) / span)
-    return metrics
-
-
 def _loop(config, learner, stream, runtime, run_dir, metrics_path, dashboard) -> None:
     tc = config.train
     bar = tqdm(
@@ -357,9 +222,17 @@ def _loop(config, learner, stream, runtime, run_dir, metrics_path, dashboard) ->
                     f"AUC@10 {summary['auc']['10']:.3f}"
                 )
 
+        pipeline = Pipeline() if tc.max_staleness == 1 else None
         while learner.step < tc.iterations:
             errors: list[float] = []
-            metrics = train_step(config, learner, stream, runtime.blackbox, errors)
+            if pipeline is not None:
+                coming = learner.step + 1
+                pipeline.allow = coming % tc.checkpoint_every != 0 and (
+                    coming < tc.iterations
+                )
+            metrics = train_step(
+                config, learner, stream, runtime.blackbox, errors, pipeline
+            )
             step = learner.step
             media.add_errors(errors)
             if media.due(step):

@@ -14,6 +14,9 @@ train:
   workers: 32
   batch_size: 8
   micro_batch_size: 2
+  # The actors get the next step while the learner backpropagates this one; at
+  # lr 1e-7 a gradient one update old is indistinguishable (README: Pipelining).
+  max_staleness: 1
   device: cuda
   lr_features: 1.0e-7
   checkpoint_every: 1000

@@ -48,7 +48,7 @@ from common.models.disk import DISK
 from common.types import Pair, RolloutResult
 from learner.blackbox import make_blackbox
 from learner.learner import Learner, image_to_tensor
-from learner.train import PairStream
+from learner.step import PairStream
 
 
 def _key(image: torch.Tensor) -> tuple:

@@ -183,24 +183,29 @@ def test_cli_train_runs_with_flags(tmp_path):
     assert cfg.wandb.mode == "disabled"
 
 
-def test_distributed_run_with_two_actors(tmp_path, ray_local):
+@pytest.mark.parametrize("staleness", [0, 1])
+def test_distributed_run_with_two_actors(tmp_path, ray_local, staleness):
     run_dir = train.main(
         _config(
             tmp_path,
             "train.workers=2",
-            "train.iterations=2",
-            "train.val_every=2",
+            "train.iterations=3",
+            "train.val_every=3",
+            "train.checkpoint_every=3",
             "train.batch_size=2",
+            f"train.max_staleness={staleness}",
         )
     )
     lines = _lines(run_dir)
     steps = [x for x in lines if "train/loss_mean" in x]
-    assert [x["step"] for x in steps] == [1, 2]
+    assert [x["step"] for x in steps] == [1, 2, 3]
     assert all(x["rollout/runs"] == 18 for x in steps)
-    assert all(x["rollout/staleness_max"] == 0 for x in steps)
+    # Pipelined: steps 2 and 3 were sampled while the step before ran.
+    expected = [0, 1, 1] if staleness else [0, 0, 0]
+    assert [x["rollout/staleness_max"] for x in steps] == expected
     assert all(x["rollout/actor_restarts"] == 0 for x in steps)
     evals = [x for x in lines if "eval/auc@10" in x]
-    assert evals and evals[-1]["eval/version"] == 2
+    assert evals and evals[-1]["eval/version"] == 3
     assert ray_local.is_initialized()  # the session's instance was reused, not stopped
 
 

@@ -1,0 +1,207 @@
+"""One training step (``train_step``) and what it draws on: the resumable pair
+stream, the pipeline of ``train.max_staleness = 1`` and the step's metrics. No Ray
+here: the black box is whatever ``submit``/``gather`` object it is given."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.config import Config
+from common.data.errors import BadInputError
+from common.types import Pair, RolloutResult
+from learner.blackbox import peak_rss_mb
+from learner.learner import Learner, PairSample
+from rollout.worker import summarize
+
+
+class PairStream:
+    """Deterministic, resumable stream of training pairs; bad pairs are skipped.
+
+    The order is a fresh permutation per epoch from ``(seed, epoch)``, so the
+    position in the stream (``cursor``) is all a checkpoint needs to continue it.
+    """
+
+    def __init__(self, dataset, seed: int, cursor: int = 0) -> None:
+        if len(dataset) == 0:
+            raise ValueError("the training dataset has no pairs")
+        self.dataset = dataset
+        self.seed = seed
+        self.cursor = cursor
+        self.skipped = 0
+        self.skip_reasons: list[str] = []
+
+    def _index(self, position: int) -> int:
+        n = len(self.dataset)
+        epoch, offset = divmod(position, n)
+        perm = np.random.default_rng([self.seed, epoch]).permutation(n)
+        return int(perm[offset])
+
+    def next_batch(self, batch_size: int) -> tuple[list[Pair], list[int]]:
+        pairs, ids = [], []
+        misses = 0
+        while len(pairs) < batch_size:
+            idx = self._index(self.cursor)
+            self.cursor += 1
+            try:
+                pairs.append(self.dataset[idx])
+                ids.append(idx)
+                misses = 0
+            except BadInputError as e:
+                # A bad pair costs that pair only: count it, say why, keep training.
+                self.skipped += 1
+                self.skip_reasons.append(str(e))
+                misses += 1
+                if misses >= len(self.dataset):
+                    raise ValueError(
+                        f"every training pair is unreadable; last error: {e}"
+                    ) from e
+        return pairs, ids
+
+
+def step_metrics(results: list[RolloutResult]) -> dict[str, float]:
+    """Scalars of one step's runs (names namespaced for the dashboards)."""
+    summary = summarize(results)
+    reasons = summary.pop("failure_reasons", {})
+    out = {f"train/{k}": v for k, v in summary.items() if k != "runs"}
+    # One scalar per failure reason, so dashboards can plot why runs fail.
+    out.update({f"rollout/failures/{k}": float(v) for k, v in reasons.items()})
+    out["rollout/runs"] = float(len(results))
+    out["rollout/inlier_ratio"] = float(
+        np.mean([r.num_inliers / max(len(r.inliers), 1) for r in results])
+    )
+    out["rollout/gt_inlier_ratio"] = float(
+        np.mean([r.gt_inlier_ratio for r in results])
+    )
+    out["rollout/blackbox_time_mean"] = float(np.mean([r.time_s for r in results]))
+    return out
+
+
+@dataclass
+class Prefetch:
+    """The next step's micro-batches: sampled without a graph, one update early,
+    and in flight on the black box (``train.max_staleness = 1``)."""
+
+    pairs: list[Pair]
+    inflight: list[tuple[list[PairSample], object]]
+
+
+class Pipeline:
+    """Holds the prefetched step between calls of :func:`train_step`.
+
+    ``allow`` is set by the loop before each step: no prefetch in a step that ends
+    with a checkpoint or the run, so a checkpoint never has runs in flight and
+    ``--resume`` continues exactly as an uninterrupted run does.
+    """
+
+    def __init__(self) -> None:
+        self.pending: Prefetch | None = None
+        self.allow = True
+
+
+def _dispatch(config, learner, blackbox, pairs, ids, graph: bool, step=None):
+    """Sample micro-batches and submit each one's runs as soon as it is drawn;
+    returns ``(inflight, forward_s, sampling_s)``."""
+    mb = config.train.micro_batch_size
+    inflight, forward, sampling_time = [], 0.0, 0.0
+    for i in range(0, len(pairs), mb):
+        samples, tasks = learner.sample(
+            pairs[i : i + mb], ids[i : i + mb], graph=graph, step=step
+        )
+        forward += learner.timings["forward"]
+        sampling_time += learner.timings["sampling"]
+        inflight.append((samples, blackbox.submit(tasks)))
+    return inflight, forward, sampling_time
+
+
+def train_step(
+    config: Config,
+    learner: Learner,
+    stream: PairStream,
+    blackbox,
+    errors: list[float] | None = None,
+    pipeline: Pipeline | None = None,
+):
+    """One optimiser step over ``batch_size`` pairs in micro-batches; ``errors``
+    (if given) receives each run's pose error (for the dashboard's histograms).
+
+    Each micro-batch's runs go to the black box as soon as it is sampled, so the
+    actors work while the next one is forwarded; each is backpropagated when its
+    runs are back and its graph freed, and the optimiser steps once, after all of
+    them (no graph is ever held across ``optimizer.step()``). With a ``pipeline``
+    (``max_staleness = 1``) the step uses the pairs prefetched by the step before,
+    and, while its own runs are in flight, prefetches the next step's.
+    """
+    tc = config.train
+    t0 = time.perf_counter()
+    learner.zero_grad()
+    data, forward, sampling_time = 0.0, 0.0, 0.0
+    if pipeline is not None and pipeline.pending is not None:
+        pairs, inflight = pipeline.pending.pairs, pipeline.pending.inflight
+        pipeline.pending = None
+    else:
+        pairs, ids = stream.next_batch(tc.batch_size)
+        data = time.perf_counter() - t0
+        inflight, forward, sampling_time = _dispatch(
+            config, learner, blackbox, pairs, ids, graph=True
+        )
+    t1 = t0 + data
+    if pipeline is not None and pipeline.allow:
+        tp = time.perf_counter()
+        next_pairs, next_ids = stream.next_batch(tc.batch_size)
+        data += time.perf_counter() - tp
+        # Drawn with the weights before this step's update, for the next step.
+        next_inflight, f, s = _dispatch(
+            config, learner, blackbox, next_pairs, next_ids, False, learner.step + 1
+        )
+        forward, sampling_time = forward + f, sampling_time + s
+        pipeline.pending = Prefetch(next_pairs, next_inflight)
+    t2 = time.perf_counter()
+    results_all, wait, backward, parts = [], 0.0, 0.0, []
+    for samples, handle in inflight:
+        tw = time.perf_counter()
+        results = blackbox.gather(handle)
+        tb = time.perf_counter()
+        parts.append(learner.backward(samples, results))
+        backward += time.perf_counter() - tb
+        wait += tb - tw
+        results_all.extend(results)
+    if errors is not None:
+        errors.extend(max(r.err_R, r.err_t) for r in results_all)
+    version = learner.policy_version
+    tb = time.perf_counter()
+    metrics = learner.optimizer_step()
+    t4 = time.perf_counter()
+    for key in parts[0]:
+        metrics[key] = float(np.mean([p[key] for p in parts]))
+    metrics.update(step_metrics(results_all))
+    metrics["rollout/staleness_max"] = float(
+        max(version - r.policy_version for r in results_all)
+    )
+    metrics.update(
+        {
+            "system/data_time": data,
+            "system/forward_sampling_time": t2 - t0 - data,
+            "system/forward_time": forward,
+            "system/sampling_time": sampling_time,
+            "system/wait_time": wait,
+            "system/backward_time": backward + (t4 - tb),
+            "system/step_time": t4 - t0,
+            "system/runs_per_s": len(results_all) / max(t4 - t0, 1e-9),
+            "system/pairs_per_s": len(pairs) / max(t4 - t0, 1e-9),
+            "train/skipped_pairs": float(stream.skipped),
+            "learner/policy_version": float(learner.policy_version),
+            "system/learner_peak_rss_mb": peak_rss_mb(),
+        }
+    )
+    stats = getattr(blackbox, "stats", None)
+    if stats is not None:
+        metrics["rollout/actor_restarts"] = float(stats.restarts)
+        metrics["rollout/resubmitted_runs"] = float(stats.resubmitted)
+        if stats.busy_s and wait > 0:
+            # Busy time of each actor over the step's wall time since dispatch.
+            span = t4 - t1
+            metrics["rollout/actor_utilisation"] = float(np.mean(stats.busy_s) / span)
+    return metrics

@@ -1,0 +1,158 @@
+"""``train.max_staleness = 1``: samples drawn without a graph one update early, their
+log-probabilities rebuilt at backward time (``Learner.rebuild``), the pipelined
+loop in ``train_step`` and its exact resume."""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from common import sampling
+from common.config import Config, load_config, with_overrides
+from common.data import build_dataset
+from common.models.ngransac import load_ngransac
+from common.models.registry import build_backbone
+from learner import train
+from learner.blackbox import InProcessBlackBox
+from learner.learner import Learner
+from tests.conftest import SHARED
+from tests.learner.test_train import FAST
+
+PUBLIC_NET = SHARED / "weights" / "ngransac_weights_e2e_E_rs_r0.80_.net"
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _config(*extra: str) -> Config:
+    return load_config(None, [*FAST, "sampling.keypoint_samples=2", *extra])
+
+
+def _learner(cfg: Config, ngransac: bool) -> Learner:
+    torch.manual_seed(0)  # the same random SuperPoint for every learner
+    model, _ = build_backbone(cfg.model)
+    net = load_ngransac(PUBLIC_NET) if ngransac else None
+    return Learner(cfg, model, "cpu", ngransac=net)
+
+
+def _grads(learner: Learner) -> dict[str, torch.Tensor]:
+    modules = {"model": learner.model, "ngransac": learner.ngransac}
+    return {
+        f"{m}.{k}": p.grad.clone()
+        for m, module in modules.items()
+        if module is not None
+        for k, p in module.named_parameters()
+        if p.grad is not None
+    }
+
+
+@pytest.mark.parametrize("estimator", ["poselib", "ngransac"])
+def test_rebuilt_sample_gives_the_graph_gradient_when_weights_are_unchanged(
+    estimator,
+):
+    extra = [f"estimator.name={estimator}", "estimator.hypotheses=8"]
+    cfg = _config(*extra)
+    pair = build_dataset(cfg.data, "train")[0]
+    grads, tasks_by_mode = {}, {}
+    for graph in (True, False):
+        learner = _learner(cfg, ngransac=estimator == "ngransac")
+        samples, tasks = learner.sample([pair], [0], graph=graph)
+        assert (samples[0].replay is None) == graph
+        results = InProcessBlackBox(cfg.estimator).run(tasks)
+        # Distinct losses: random weights fail every run at the same maximal loss,
+        # which would leave every advantage (and gradient) zero.
+        results = [dc.replace(r, loss=float(i)) for i, r in enumerate(results)]
+        learner.zero_grad()
+        learner.backward(samples, results)
+        grads[graph], tasks_by_mode[graph] = _grads(learner), tasks
+    # The same draws: the learners' generators share the seed.
+    for a, b in zip(tasks_by_mode[True], tasks_by_mode[False], strict=True):
+        assert (a.kpts0 == b.kpts0).all() and (a.kpts1 == b.kpts1).all()
+    assert grads[True].keys() == grads[False].keys()
+    assert any(k.startswith("ngransac") for k in grads[True]) == (
+        estimator == "ngransac"
+    )
+    for k in grads[True]:
+        torch.testing.assert_close(grads[False][k], grads[True][k], msg=k)
+        assert grads[True][k].abs().sum() > 0, k
+
+
+def test_rebuild_uses_the_weights_of_the_update_step():
+    cfg = _config()
+    pair = build_dataset(cfg.data, "train")[0]
+    learner = _learner(cfg, ngransac=False)
+    samples, _ = learner.sample([pair], [0], graph=False)
+    stale = samples[0].logp_kpts.clone()
+    with torch.no_grad():
+        for p in learner.model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    rebuilt = learner.rebuild(samples[0])
+    assert rebuilt.replay is None and rebuilt.logp_kpts.requires_grad
+    # By hand under the new weights: the sum of the drawn pixels' log-densities.
+    expected = torch.zeros(len(stale))
+    for image, idx in zip(
+        (pair.image0, pair.image1), samples[0].replay.kpt_idx, strict=True
+    ):
+        x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
+        with torch.no_grad():
+            score, _ = learner.model(x)
+            logits = learner.model.keypoint_logits(score, image.shape[:2])
+        log_density = torch.log_softmax(logits.flatten(), dim=0)
+        expected += log_density[idx].sum(dim=1)
+    torch.testing.assert_close(rebuilt.logp_kpts.detach(), expected)
+    assert not torch.allclose(expected, stale)
+    assert sampling.keypoint_log_prob is not None  # the one definition, used above
+
+
+def _lines(run_dir: Path) -> list[dict]:
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    return [x for x in map(json.loads, lines) if "train/loss_mean" in x]
+
+
+def _run(tmp_path: Path, name: str, *extra: str) -> Path:
+    return train.main(
+        _config("train.max_staleness=1", f"run_dir={tmp_path / name}", *extra)
+    )
+
+
+def test_pipelined_steps_use_samples_one_update_old(tmp_path):
+    run = _run(tmp_path, "run", "train.iterations=4", "train.checkpoint_every=4")
+    lines = _lines(run)
+    # Step 1 samples synchronously and prefetches step 2, ... ; step 4 ends the run.
+    assert [x["rollout/staleness_max"] for x in lines] == [0, 1, 1, 1]
+    # 2 key-point samples x 3 match samples, B = 1: no run lost in the pipeline.
+    assert all(x["rollout/runs"] == 6 for x in lines)
+
+
+def test_pipelined_run_resumes_exactly(tmp_path):
+    straight = _run(tmp_path, "straight", "train.iterations=4")
+    split = _run(tmp_path, "split", "train.iterations=2")
+    cfg = load_config(split / "config.yaml", ["train.iterations=4"])
+    train.main(cfg, resume=True)
+    weights = [
+        torch.load(r / "weights" / "superpoint.pth", weights_only=True)
+        for r in (straight, split)
+    ]
+    for k in weights[0]:
+        assert torch.equal(weights[0][k], weights[1][k]), k
+    a, b = _lines(straight), _lines(split)
+    assert [x["train/loss_mean"] for x in a] == [x["train/loss_mean"] for x in b]
+    # checkpoint_every=2: steps 1 and 3 prefetch, 2 and 4 (checkpoints) do not.
+    assert [x["rollout/staleness_max"] for x in a] == [0, 1, 0, 1]
+
+
+def test_staleness_above_one_is_refused(tmp_path):
+    cfg = with_overrides(
+        _config(f"run_dir={tmp_path / 'x'}"), train=dict(max_staleness=2)
+    )
+    with pytest.raises(ValueError, match="train.max_staleness"):
+        train.main(cfg)
