@@ -10,7 +10,7 @@ markdown table beside it:
    efficiency, and the Ray overhead per call (one local Ray instance on 127.0.0.1);
 3. the learner's cost per pair (forward, key points, MNN, match sampling,
    backward) at several image sizes, on the CPU and on the GPU when present;
-4. full training steps (``learner.train.train_step``) at paper settings with 1 and B
+4. full training steps (``learner.step.train_step``) at paper settings with 1 and B
    pairs, in-process and on the actors, next to the bound
    ``9 B t_blackbox / actors + t_learner``;
 5. the paper's sequential loop (``learner.bench_reference``) on the same pairs.
@@ -385,7 +385,7 @@ def main(cfg: BenchConfig) -> Path:
         + cfg.throughput_repeats * len(counts)
         + 1
         + len(cfg.backbones) * len(sizes) * len(cfg.devices)
-        + 2 * len({1, cfg.step_batch})
+        + 3 * len({1, cfg.step_batch})
         + 1
     )
     threads = torch.get_num_threads()

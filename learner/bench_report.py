@@ -68,6 +68,16 @@ def markdown(report: dict) -> str:
                     "our step (B pairs, actors) over its bound",
                     _f(report["step_over_bound"], 2),
                 ],
+                [
+                    "pipelined (max_staleness 1): reference over ours, B=1 / "
+                    "per pair with B pairs",
+                    f"{_f(report['ratio_vs_reference_loop_pipelined'], 2)} / "
+                    f"{_f(report['ratio_vs_reference_loop_per_pair_pipelined'], 2)}",
+                ],
+                [
+                    "pipelined step (B pairs) over the sequential bound",
+                    _f(report["pipelined_step_over_bound"], 2),
+                ],
                 ["reference loop s/step", _f(report["reference_step_s"], 2)],
                 ["paper s/step (K80)", "1.5-2.1"],
             ],
@@ -246,6 +256,8 @@ def headline(report: dict, counts: list[int], paper_step_s) -> dict:
     B = max(b for _, b in steps)
     ours_1 = steps[("distributed", 1)]
     ours_b = steps[("distributed", B)]
+    piped_1 = steps.get(("distributed, pipelined", 1))
+    piped_b = steps.get(("distributed, pipelined", B))
     ref = report["reference"]["step_s"]
     return {
         "speedup_2_over_1": by_n[2]["speedup"] if 2 in by_n else None,
@@ -254,6 +266,15 @@ def headline(report: dict, counts: list[int], paper_step_s) -> dict:
         "ratio_vs_reference_loop": ref / ours_1["step_s"],
         "ratio_vs_reference_loop_per_pair": ref / ours_b["per_pair_s"],
         "step_over_bound": ours_b["step_over_bound"],
+        # train.max_staleness = 1: the actors get the next step while the learner
+        # works, so a step can go below the sequential bound, towards its floor.
+        "ratio_vs_reference_loop_pipelined": ref / piped_1["step_s"]
+        if piped_1
+        else None,
+        "ratio_vs_reference_loop_per_pair_pipelined": ref / piped_b["per_pair_s"]
+        if piped_b
+        else None,
+        "pipelined_step_over_bound": piped_b["step_over_bound"] if piped_b else None,
         "reference_step_s": ref,
         "paper_step_s": list(paper_step_s),
         "actors": counts[-1],

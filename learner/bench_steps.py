@@ -40,7 +40,9 @@ def learner_section(cfg: BenchConfig, sizes, bar) -> list[dict]:
 
 
 # ------------------------------------------------------------------ section 4
-def step_config(cfg: BenchConfig, batch: int, workers: int) -> Config:
+def step_config(
+    cfg: BenchConfig, batch: int, workers: int, staleness: int = 0
+) -> Config:
     """The paper's settings (600 key points, 3 x 3 runs, its RANSAC, lr 1e-7)."""
     H, W = parse_size(cfg.step_image_size)
     return Config(
@@ -55,6 +57,7 @@ def step_config(cfg: BenchConfig, batch: int, workers: int) -> Config:
             device=cfg.step_device,
             val_every=0,
             seed=cfg.seed,
+            max_staleness=staleness,
         ),
     )
 
@@ -79,16 +82,22 @@ def measure_steps(
     allocator's and the kernels', not the learner object's)."""
     from common.models.registry import build_backbone
     from learner.learner import Learner, resolve_device
-    from learner.train import PairStream, train_step
+    from learner.step import PairStream, Pipeline, train_step
 
     device = resolve_device(config.train.device)
     learner = Learner(config, build_backbone(config.model)[0], device)
     stream = PairStream(dataset, cfg.seed)
-    if warmup:
-        train_step(config, learner, stream, blackbox)
+    pipeline = Pipeline() if config.train.max_staleness else None
+    if warmup or pipeline is not None:
+        # Pipelined: the untimed step also fills the pipeline (steady state).
+        train_step(config, learner, stream, blackbox, pipeline=pipeline)
     steps = [
-        train_step(config, learner, stream, blackbox) for _ in range(cfg.step_repeats)
+        train_step(config, learner, stream, blackbox, pipeline=pipeline)
+        for _ in range(cfg.step_repeats)
     ]
+    if pipeline is not None and pipeline.pending is not None:
+        for _, handle in pipeline.pending.inflight:
+            blackbox.gather(handle)  # nothing left on the actors for the next row
     B = config.train.batch_size
     runs = 9 * B  # n_X * n_M at the paper's settings
     in_process = config.train.workers == 0
@@ -112,8 +121,9 @@ def measure_steps(
     med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
     # With the parts as they ran in this step (slowed by sharing the cores).
     bound_own = runs * med["bb"] / actors + med["learner"]
+    mode = "in-process" if in_process else "distributed"
     return {
-        "mode": "in-process" if in_process else "distributed",
+        "mode": mode + (", pipelined" if pipeline is not None else ""),
         "batch_size": B,
         "actors": actors,
         "step_s": med["step"],
@@ -140,10 +150,11 @@ def step_section(cfg: BenchConfig, pool, actors: int, dataset, bar) -> list[dict
     rows = []
     for batch in sorted({1, cfg.step_batch}):
         alone = None
-        for workers in (0, actors):
+        for workers, staleness in ((0, 0), (actors, 0), (actors, 1)):
             mode = "in-process" if workers == 0 else f"{actors} actors"
+            mode += ", pipelined" if staleness else ""
             bar.set_description(f"4 step: B={batch}, {mode}")
-            config = step_config(cfg, batch, workers)
+            config = step_config(cfg, batch, workers, staleness)
             blackbox = InProcessBlackBox(config.estimator) if workers == 0 else pool
             row = measure_steps(
                 cfg, config, dataset, blackbox, max(workers, 1), warmup=not rows

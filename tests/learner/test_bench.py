@@ -132,10 +132,9 @@ def test_steps_sit_near_their_bound(report):
     data = report[0]
     rows = {(r["mode"], r["batch_size"]): r for r in data["step"]}
     assert set(rows) == {
-        ("in-process", 1),
-        ("distributed", 1),
-        ("in-process", 2),
-        ("distributed", 2),
+        (mode, B)
+        for mode in ("in-process", "distributed", "distributed, pipelined")
+        for B in (1, 2)
     }
     for (mode, B), r in rows.items():
         assert r["actors"] == (1 if mode == "in-process" else 2)
@@ -150,9 +149,14 @@ def test_steps_sit_near_their_bound(report):
         )
         assert r["bound_s"] == pytest.approx(expected)
         assert r["per_pair_s"] == pytest.approx(r["step_s"] / B)
-        # Micro-batches may overlap the learner with the actors, so a step can beat
-        # the no-overlap bound a little, never by much.
+        # Micro-batches (and the pipeline) overlap the learner with the actors, so
+        # a step can beat the no-overlap bound, but never its floor: the learner's
+        # own time, or all runs spread over the actors.
         assert r["bound_s"] <= 2.0 * r["step_s"], (mode, B)
+        floor = max(
+            9 * B * alone["blackbox_run_ms"] / 1e3 / r["actors"], alone["learner_s"]
+        )
+        assert r["step_s"] >= 0.5 * floor, (mode, B)
         if mode == "in-process":
             # Everything in sequence: the step is its parts.
             assert r["step_over_bound"] == pytest.approx(1.0, abs=0.1)
@@ -168,6 +172,9 @@ def test_reference_ratio_is_the_quotient_of_the_step_times(report):
     )
     assert data["ratio_vs_reference_loop_per_pair"] == pytest.approx(
         ref["step_s"] / ours[("distributed", 2)]["per_pair_s"]
+    )
+    assert data["ratio_vs_reference_loop_pipelined"] == pytest.approx(
+        ref["step_s"] / ours[("distributed, pipelined", 1)]["step_s"]
     )
     stages = ref["stages_s"]
     for s in ("forward", "keypoints", "matching", "blackbox", "backward"):
