@@ -51,7 +51,7 @@ from learner.bench_steps import (
     step_pairs,
     step_section,
 )
-from learner.learner import flush_denormals
+from learner.device import flush_denormals
 
 COMMAND = "bench"
 HELP = (

@@ -23,9 +23,9 @@ import torch
 
 from common import sampling
 from common.config import EstimatorConfig, ModelConfig, SamplingConfig, field_docs
+from common.detection import image_to_tensor
 from common.geometry import essential_from_pose
 from common.types import Pair, RolloutTask
-from learner.learner import image_to_tensor
 from learner.reinforce import reinforce_surrogate
 from rollout.worker import RolloutWorker
 

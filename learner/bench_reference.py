@@ -34,9 +34,9 @@ import numpy as np
 import torch
 
 from common.config import Config
+from common.detection import image_to_tensor
 from common.types import Pair, RolloutTask
 from learner.bench_parts import StageTimer, device_sync
-from learner.learner import image_to_tensor
 from rollout.worker import RolloutWorker
 
 

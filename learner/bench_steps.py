@@ -81,7 +81,8 @@ def measure_steps(
     untimed step first (once per process is enough: the one-off costs are the
     allocator's and the kernels', not the learner object's)."""
     from common.models.registry import build_backbone
-    from learner.learner import Learner, resolve_device
+    from learner.device import resolve_device
+    from learner.learner import Learner
     from learner.step import PairStream, Pipeline, train_step
 
     device = resolve_device(config.train.device)
@@ -173,7 +174,7 @@ def step_section(cfg: BenchConfig, pool, actors: int, dataset, bar) -> list[dict
 def reference_section(cfg: BenchConfig, dataset, bar) -> dict:
     from common.models.registry import build_backbone
     from learner.bench_reference import ReferenceLoop
-    from learner.learner import resolve_device
+    from learner.device import resolve_device
 
     bar.set_description("5 reference loop")
     config = step_config(cfg, 1, 0)

@@ -8,10 +8,8 @@ released by :meth:`Learner.update`.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,40 +17,11 @@ import torch
 
 from common import sampling
 from common.config import Config
+from common.detection import image_to_tensor
 from common.geometry import normalize_points
 from common.models.base import FeatureNet
 from common.types import Pair, RolloutResult, RolloutTask
 from learner.reinforce import reinforce_surrogate
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"train.device={name!r} but CUDA is not available")
-    return torch.device(name)
-
-
-@contextlib.contextmanager
-def flush_denormals() -> Iterator[None]:
-    """Flush denormal floats to zero on the CPU while the block runs (off after).
-
-    DISK's logits span hundreds of units, so its softmax gradients underflow into
-    denormals, which CPUs process far slower: measured at 240x320, the backward
-    pass took 3.8 s with them and 2.1 s flushed (SuperPoint: no change). Nothing
-    the learner computes is that small on purpose.
-    """
-    torch.set_flush_denormal(True)
-    try:
-        yield
-    finally:
-        torch.set_flush_denormal(False)
-
-
-def image_to_tensor(image: np.ndarray, device: torch.device) -> torch.Tensor:
-    """RGB ``uint8`` ``(H, W, 3)`` to float ``(1, 3, H, W)`` in ``[0, 1]``."""
-    t = torch.from_numpy(np.ascontiguousarray(image)).to(device)
-    return t.permute(2, 0, 1).unsqueeze(0).float() / 255.0  # (1, 3, H, W)
 
 
 @dataclass

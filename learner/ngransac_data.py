@@ -119,7 +119,7 @@ class Source:
     @torch.no_grad()
     def _sample(self, pair: Pair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One draw of the training sampler (as ``Learner._sample_pair``)."""
-        from learner.learner import image_to_tensor
+        from common.detection import image_to_tensor
 
         kpts, descs = [], []
         for image in (pair.image0, pair.image1):

@@ -189,7 +189,7 @@ def build_network(cfg: NGRansacInitConfig) -> tuple[NGRansacNet, str]:
 
 def main(cfg: NGRansacInitConfig) -> Path:
     """Train; returns the run directory (weights in ``weights/ngransac.net``)."""
-    from learner.learner import resolve_device
+    from learner.device import resolve_device
     from learner.train import atomic_save
 
     check_config(cfg)

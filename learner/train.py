@@ -24,7 +24,8 @@ from common.config import Config, save_config, to_dict
 from common.data import build_dataset
 from common.models.registry import build_backbone, export_backbone
 from learner.blackbox import BlackBox, make_blackbox
-from learner.learner import Learner, flush_denormals, resolve_device
+from learner.device import flush_denormals, resolve_device
+from learner.learner import Learner
 from learner.step import PairStream, Pipeline, step_metrics, train_step
 
 __all__ = ["PairStream", "Pipeline", "main", "step_metrics", "train_step"]

@@ -42,12 +42,13 @@ from torch import nn
 from common import sampling
 from common.config import Config, with_overrides
 from common.data.synthetic import render_pair
+from common.detection import image_to_tensor
 from common.models.base import FeatureNet
 from common.models.dense import crop_map
 from common.models.disk import DISK
 from common.types import Pair, RolloutResult
 from learner.blackbox import make_blackbox
-from learner.learner import Learner, image_to_tensor
+from learner.learner import Learner
 from learner.step import PairStream
 
 
