@@ -50,13 +50,8 @@ LR_FEATURES, LR_NGRANSAC = 1e-5, 1e-4
 HYPOTHESES = 16
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Two shared cores: torch's thread pool fighting other processes is 10x slower.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# Two shared cores: torch's thread pool fighting other processes is 10x slower.
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def config(**train) -> Config:

@@ -31,13 +31,8 @@ THR = 1e-3
 H, W = 120, 160
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Two shared cores: torch's thread pool fighting other processes is 10x slower.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# Two shared cores: torch's thread pool fighting other processes is 10x slower.
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def small(run_dir: Path, **kw) -> NGRansacInitConfig:

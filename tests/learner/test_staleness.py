@@ -25,12 +25,8 @@ from tests.learner.test_train import FAST
 PUBLIC_NET = SHARED / "weights" / "ngransac_weights_e2e_E_rs_r0.80_.net"
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# Two shared cores: torch's thread pool fighting other processes is 10x slower.
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _config(*extra: str) -> Config:
