@@ -125,6 +125,11 @@ def main(argv: list[str] | None = None):
     return None
 
 
+def stage_main(command: str) -> None:
+    """``python -m learner.<stage>``: the same as ``rfp <command>``."""
+    main([command, *sys.argv[1:]])
+
+
 def entry() -> int:
     """The ``rfp`` console script: exit status 0 on success (``main`` returns the
     output path, which ``sys.exit`` would print and turn into status 1)."""

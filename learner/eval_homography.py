@@ -274,15 +274,11 @@ def plot_mma(results: dict) -> np.ndarray:
 def main(cfg: HomographyEvalConfig) -> Path:
     """Run ``rfp eval-homography``; returns the JSON path (.md and .png beside)."""
     from common.viz import save_png
-    from learner.eval_report import write_json
+    from learner.eval_report import write_report
 
     results = run(cfg)
     path = Path(cfg.output)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, results)
-    table = markdown_table(results)
-    path.with_suffix(".md").write_text(table)
-    print(table)
+    write_report(path, results, markdown_table(results))
     save_png(path.with_suffix(".png"), plot_mma(results))
     print(f"wrote {path}, {path.with_suffix('.md')}, {path.with_suffix('.png')}")
     return path
@@ -291,20 +287,13 @@ def main(cfg: HomographyEvalConfig) -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``rfp eval-homography`` flags (one per config field)."""
     docs = {k: v.replace("``", "") for k, v in field_docs(HomographyEvalConfig).items()}
+    from learner.eval_report import add_feature_arguments
+
     a = parser.add_argument
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", metavar="DIR", help=docs["images"])
     src.add_argument("--hpatches", metavar="DIR", help=docs["hpatches"])
-    a(
-        "--features",
-        "--method",
-        dest="features",
-        action="append",
-        default=[],
-        metavar="NAME[:WEIGHTS]",
-        help=docs["features"] + " Repeat to compare methods side by side.",
-    )
-    a("--weights", help=docs["weights"])
+    add_feature_arguments(a, docs, " Repeat to compare methods side by side.")
     a("--output", default="homography.json", help=docs["output"])
     a("--max-image-dim", type=int, help=docs["max_image_dim"])
     a("--max-sequences", type=int, help=docs["max_sequences"])

@@ -71,6 +71,31 @@ def error_panels(results: dict) -> dict[str, dict[str, list[float]]]:
     return panels
 
 
+def write_report(path: Path, results: dict, table: str) -> None:
+    """``results`` as JSON at ``path`` and the markdown ``table`` beside it
+    (``.md``), which is also printed: what every ``rfp eval*`` stage writes."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json(path, results)
+    path.with_suffix(".md").write_text(table)
+    print(table)
+
+
+def add_feature_arguments(add, docs: dict[str, str], extra_help: str = "") -> None:
+    """The methods flags of the evaluation stages: ``--features`` (alias
+    ``--method``, repeatable ``NAME[:WEIGHTS]``) and ``--weights``; ``add`` is the
+    parser's ``add_argument``, ``docs`` the config's field docs."""
+    add(
+        "--features",
+        "--method",
+        dest="features",
+        action="append",
+        default=[],
+        metavar="NAME[:WEIGHTS]",
+        help=docs["features"] + extra_help,
+    )
+    add("--weights", help=docs["weights"])
+
+
 def write_json(path: Path, results: dict) -> None:
     """results.json via a temporary file and a rename (never half written)."""
     tmp = path.with_name(path.name + ".tmp")

@@ -320,15 +320,11 @@ def markdown_table(results: dict) -> str:
 
 def main(cfg: SfmEvalConfig) -> Path:
     """Run ``rfp eval-sfm``; returns the JSON path (.md and models beside)."""
-    from learner.eval_report import write_json
+    from learner.eval_report import write_report
 
     results = run(cfg)
     path = Path(cfg.output)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, results)
-    table = markdown_table(results)
-    path.with_suffix(".md").write_text(table)
-    print(table)
+    write_report(path, results, markdown_table(results))
     print(f"wrote {path}, {path.with_suffix('.md')}, models under")
     for m in results["methods"].values():
         print(f"  {m['model'] or m['path'] + ' (no model)'}")
@@ -338,18 +334,11 @@ def main(cfg: SfmEvalConfig) -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``rfp eval-sfm`` flags (one per config field)."""
     docs = {k: v.replace("``", "") for k, v in field_docs(SfmEvalConfig).items()}
+    from learner.eval_report import add_feature_arguments
+
     a = parser.add_argument
     a("--images", metavar="DIR", required=True, help=docs["images"])
-    a(
-        "--features",
-        "--method",
-        dest="features",
-        action="append",
-        default=[],
-        metavar="NAME[:WEIGHTS]",
-        help=docs["features"] + " Repeat to compare methods side by side.",
-    )
-    a("--weights", help=docs["weights"])
+    add_feature_arguments(a, docs, " Repeat to compare methods side by side.")
     a("--output", default="sfm.json", help=docs["output"])
     a("--max-image-dim", type=int, help=docs["max_image_dim"])
     a("--max-images", type=int, help=docs["max_images"])

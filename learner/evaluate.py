@@ -49,10 +49,11 @@ from common.viz import plot_cumulative_errors, save_png
 from learner.dashboard import MODES
 from learner.eval_report import (
     KINDS,
+    add_feature_arguments,
     error_panels,
     markdown_table,
     summarise,
-    write_json,
+    write_report,
 )
 
 FORMATS = ("yi", "pairs", "synthetic")
@@ -350,11 +351,7 @@ def main(cfg: EvalConfig) -> Path:
     wandb_mode = resolve_mode(cfg.wandb)  # before the evaluation: fail fast
     results = run(cfg)
     path = Path(cfg.output)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, results)
-    table = markdown_table(results)
-    path.with_suffix(".md").write_text(table)
-    print(table)
+    write_report(path, results, markdown_table(results))
     save_png(
         path.with_suffix(".png"),
         plot_cumulative_errors({}, panels=error_panels(results)),
@@ -390,16 +387,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--data", action="append", default=[], metavar="[KIND:]PATH", help=docs["data"])
     a("--format", choices=FORMATS, help=docs["format"])
     a("--vis-threshold", type=float, default=0.05, help=docs["vis_threshold"])
-    a(
-        "--features",
-        "--method",
-        dest="features",
-        action="append",
-        default=[],
-        metavar="NAME[:WEIGHTS]",
-        help=docs["features"],
-    )
-    a("--weights", help=docs["weights"])
+    add_feature_arguments(a, docs)
     a("--estimator", default="opencv-ransac", help=docs["estimator"])
     a("--ngransac-weights", help=docs["ngransac_weights"])
     a("--max-image-dim", type=int, help=docs["max_image_dim"])
@@ -426,13 +414,6 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
 
 
 if __name__ == "__main__":
-    _parser = argparse.ArgumentParser(
-        prog="rfp eval", description=__doc__.split("\n")[0]
-    )
-    add_arguments(_parser)
-    _args = _parser.parse_args()
-    try:
-        _cfg = config_from_args(_args)
-    except (ValueError, FileNotFoundError) as _e:
-        _parser.error(str(_e))
-    main(_cfg)
+    from learner.cli import stage_main
+
+    stage_main(COMMAND)

@@ -159,6 +159,6 @@ def run(args: argparse.Namespace) -> Path:
 
 
 if __name__ == "__main__":
-    _parser = argparse.ArgumentParser(prog="rfp plot", description=HELP)
-    add_arguments(_parser)
-    print(run(_parser.parse_args()))
+    from learner.cli import stage_main
+
+    stage_main(COMMAND)

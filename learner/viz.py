@@ -25,6 +25,7 @@ from common.evaluation import (
     pair_rng,
 )
 from common.viz import checkpoint_pictures, matches_picture, save_png
+from learner.eval_report import add_feature_arguments
 from learner.evaluate import (
     FORMATS,
     EvalConfig,
@@ -117,16 +118,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--data", required=True, metavar="[KIND:]PATH", help=docs["data"])
     a("--format", choices=FORMATS, help=docs["format"])
     a("--vis-threshold", type=float, default=0.05, help=docs["vis_threshold"])
-    a(
-        "--features",
-        "--method",
-        dest="features",
-        action="append",
-        default=[],
-        metavar="NAME[:WEIGHTS]",
-        help=docs["features"],
-    )
-    a("--weights", help=docs["weights"])
+    add_feature_arguments(a, docs)
     a("--estimator", default="opencv-ransac", help=docs["estimator"])
     a(
         "--pair",
@@ -153,13 +145,6 @@ def config_from_args(args: argparse.Namespace) -> VizConfig:
 
 
 if __name__ == "__main__":
-    _parser = argparse.ArgumentParser(
-        prog="rfp viz", description=__doc__.split("\n")[0]
-    )
-    add_arguments(_parser)
-    _args = _parser.parse_args()
-    try:
-        _cfg = config_from_args(_args)
-    except (ValueError, FileNotFoundError) as _e:
-        _parser.error(str(_e))
-    main(_cfg)
+    from learner.cli import stage_main
+
+    stage_main(COMMAND)
