@@ -486,10 +486,6 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     return BenchConfig(**{f.name: getattr(args, f.name) for f in fields(BenchConfig)})
 
 
-def run(args: argparse.Namespace) -> Path:
-    return main(config_from_args(args))
-
-
 __all__ = [
     "COMMAND",
     "HELP",
@@ -499,5 +495,4 @@ __all__ = [
     "config_from_args",
     "main",
     "resolve",
-    "run",
 ]

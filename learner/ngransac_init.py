@@ -344,10 +344,6 @@ def config_from_args(args: argparse.Namespace) -> NGRansacInitConfig:
     return cfg
 
 
-def run(args: argparse.Namespace) -> Path:
-    return main(config_from_args(args))
-
-
 __all__ = [
     "COMMAND",
     "HELP",
@@ -356,5 +352,4 @@ __all__ = [
     "check_config",
     "config_from_args",
     "main",
-    "run",
 ]
