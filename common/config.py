@@ -181,6 +181,16 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+def from_namespace(cls: type, args: Any, tuples: tuple[str, ...] = ()) -> Any:
+    """The dataclass ``cls`` from parsed arguments that hold one attribute per
+    field (the stages' ``add_arguments`` make them); the fields in ``tuples``
+    (repeatable flags, parsed as lists) become tuples."""
+    values = {f.name: getattr(args, f.name) for f in fields(cls)}
+    for name in tuples:
+        values[name] = tuple(values[name])
+    return cls(**values)
+
+
 def flat_keys(cls: type = Config, prefix: str = "") -> dict[str, tuple[Any, str]]:
     """All dotted keys of a config class with their default and docstring."""
     out: dict[str, tuple[Any, str]] = {}

@@ -27,7 +27,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from common.config import (
     EstimatorConfig,
+    from_namespace,
 )
 from learner.bench_parts import (
     blackbox_cost,
@@ -483,7 +484,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> BenchConfig:
-    return BenchConfig(**{f.name: getattr(args, f.name) for f in fields(BenchConfig)})
+    return from_namespace(BenchConfig, args)
 
 
 __all__ = [

@@ -30,12 +30,12 @@ GROUP is ``all`` and, for HPatches, ``illumination`` (``i_*``) and ``viewpoint``
 from __future__ import annotations
 
 import argparse
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from common.config import field_docs
+from common.config import field_docs, from_namespace
 from common.data.io import read_image, resize_pair
 from common.evaluation import build_method
 from common.homography import (
@@ -308,8 +308,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> HomographyEvalConfig:
     """The validated config of parsed ``rfp eval-homography`` arguments."""
-    values = {f.name: getattr(args, f.name) for f in fields(HomographyEvalConfig)}
-    values["features"] = tuple(values["features"])
-    cfg = HomographyEvalConfig(**values)
+    cfg = from_namespace(HomographyEvalConfig, args, tuples=("features",))
     check_config(cfg)
     return cfg

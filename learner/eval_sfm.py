@@ -35,13 +35,13 @@ import itertools
 import re
 import shutil
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from common import sfm
-from common.config import field_docs
+from common.config import field_docs, from_namespace
 from common.data.errors import BadInputError
 from common.data.io import read_image, resize_pair
 from common.evaluation import build_method
@@ -361,8 +361,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> SfmEvalConfig:
     """The validated config of parsed ``rfp eval-sfm`` arguments."""
-    values = {f.name: getattr(args, f.name) for f in fields(SfmEvalConfig)}
-    values["features"] = tuple(values["features"])
-    cfg = SfmEvalConfig(**values)
+    cfg = from_namespace(SfmEvalConfig, args, tuples=("features",))
     check_config(cfg)
     return cfg

@@ -29,12 +29,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 
-from common.config import EstimatorConfig, field_docs
+from common.config import EstimatorConfig, field_docs, from_namespace
 from common.estimators import estimator_names
 from common.evaluation import (
     FEATURE_NAMES,
@@ -405,10 +405,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
     """The :class:`EvalConfig` of parsed ``rfp eval`` arguments (validated)."""
-    values = {f.name: getattr(args, f.name) for f in fields(EvalConfig)}
-    values["data"] = tuple(values["data"])
-    values["features"] = tuple(values["features"])
-    cfg = EvalConfig(**values)
+    cfg = from_namespace(EvalConfig, args, tuples=("data", "features"))
     check_config(cfg)
     return cfg
 

@@ -46,7 +46,7 @@ import torch
 import yaml
 from tqdm import tqdm
 
-from common.config import DataConfig, field_docs, to_dict
+from common.config import DataConfig, field_docs, from_namespace, to_dict
 from common.data import build_dataset, detect_layout
 from common.models.ngransac import NGRansacNet, load_ngransac, save_ngransac
 from learner.ngransac_data import InitItem, Source, evaluate, item_metrics, pair_items
@@ -337,9 +337,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> NGRansacInitConfig:
-    cfg = NGRansacInitConfig(
-        **{f.name: getattr(args, f.name) for f in fields(NGRansacInitConfig)}
-    )
+    cfg = from_namespace(NGRansacInitConfig, args)
     check_config(cfg)
     return cfg
 

@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import argparse
 import re
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, replace
 from pathlib import Path
 
-from common.config import EstimatorConfig, field_docs
+from common.config import EstimatorConfig, field_docs, from_namespace
 from common.evaluation import (
     NetworkMethod,
     build_method,
@@ -137,11 +137,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> VizConfig:
     """The :class:`VizConfig` of parsed ``rfp viz`` arguments (validated)."""
-    values = {f.name: getattr(args, f.name) for f in fields(VizConfig)}
-    values["features"] = tuple(values["features"])
-    values["pairs"] = tuple(values["pairs"]) or (0,)
-    parse_methods(values["features"], values["weights"])
-    return VizConfig(**values)
+    cfg = from_namespace(VizConfig, args, tuples=("features", "pairs"))
+    parse_methods(cfg.features, cfg.weights)
+    return replace(cfg, pairs=cfg.pairs or (0,))
 
 
 if __name__ == "__main__":
