@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 import torch
 
-from common import sampling
 from common.config import Config, load_config, with_overrides
 from common.data import build_dataset
 from common.models.ngransac import load_ngransac
@@ -106,7 +105,6 @@ def test_rebuild_uses_the_weights_of_the_update_step():
         expected += log_density[idx].sum(dim=1)
     torch.testing.assert_close(rebuilt.logp_kpts.detach(), expected)
     assert not torch.allclose(expected, stale)
-    assert sampling.keypoint_log_prob is not None  # the one definition, used above
 
 
 def _lines(run_dir: Path) -> list[dict]:
