@@ -51,9 +51,8 @@ class Replay:
     kpt_idx: list[torch.Tensor]  # per image: flat pixel indices (S, N)
     mnn: list[tuple[torch.Tensor, torch.Tensor]]  # per key-point sample: idx0, idx1
     draws: list[torch.Tensor]  # per key-point sample: (n_M, k) into its MNN list
-    # per key-point sample: NG-RANSAC's inputs m0 (K, 2), m1 (K, 2), ratio (K,),
-    # draws (n_M, k)
-    ngransac_inputs: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+    # per key-point sample: NG-RANSAC's inputs m0 (K, 2), m1 (K, 2), ratio (K,)
+    ngransac_inputs: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
 class Learner:
@@ -150,8 +149,10 @@ class Learner:
             dist = sampling.descriptor_distances(descs[0][x], descs[1][x])[i0, i1]
             logp_matches.append(sampling.match_log_prob(dist, draws))
         log_weights: list[torch.Tensor | None] = []
-        for inputs in r.ngransac_inputs:
-            weights = self._ngransac_log_weights(r.pair, *inputs)
+        for (m0, m1, ratio), draws in zip(r.ngransac_inputs, r.draws, strict=True):
+            weights = self._ngransac_log_weights(
+                r.pair, m0, m1, ratio, draws.cpu().numpy()
+            )
             log_weights += [None] * nM if weights is None else list(weights)
         return dataclasses.replace(
             sample,
@@ -222,7 +223,7 @@ class Learner:
             if replay is not None:
                 replay.mnn.append((mnn.idx0, mnn.idx1))
                 replay.draws.append(draws)
-                replay.ngransac_inputs.append((m0, m1, ratio, draws_np))
+                replay.ngransac_inputs.append((m0, m1, ratio))
             for m in range(nM):
                 sel = draws_np[m]
                 run_id = x * nM + m
