@@ -112,6 +112,9 @@ class Learner:
         ``graph=False`` keeps no autograd graph, only what was drawn (``replay``):
         for samples whose update comes after another one (the optimiser's step
         changes the weights in place, which a kept graph cannot survive).
+        ``pair_ids`` (default ``0 .. B-1``) must be unique within the step: they
+        key the results and seed the runs (the training loop passes positions in
+        the step, never dataset indices, which a step may hold twice).
         ``step`` is the step the samples are for (seeds the runs), by default
         the coming one. ``self.timings`` then holds the seconds spent in the
         forward passes and in the rest (sampling, descriptors, MNN, tasks).
@@ -120,6 +123,10 @@ class Learner:
         self.timings = {"forward": 0.0, "sampling": 0.0}
         self.model.train(self.opt_features is not None)
         pair_ids = pair_ids if pair_ids is not None else list(range(len(pairs)))
+        if len(set(pair_ids)) != len(pair_ids):
+            # Results come back keyed by (pair_id, run_id): a repeated id would
+            # hand one sample's losses to both.
+            raise ValueError(f"pair_ids must be unique within a step, got {pair_ids}")
         seed_step = self.step if step is None else step
         samples, tasks = [], []
         with torch.set_grad_enabled(graph and torch.is_grad_enabled()):
@@ -314,6 +321,8 @@ class Learner:
         sc = self.config.sampling
         nX, nM = sc.keypoint_samples, sc.match_samples
         by_key = {(r.pair_id, r.run_id): r for r in results}
+        if len(by_key) != len(results):
+            raise ValueError("results repeat a (pair_id, run_id): ids must be unique")
         total = torch.zeros((), device=self.device)
         for s in map(self.rebuild, samples):
             runs = [by_key[(s.pair_id, i)] for i in range(nX * nM)]

@@ -101,15 +101,20 @@ class Pipeline:
         self.allow = True
 
 
-def _dispatch(config, learner, blackbox, pairs, ids, graph: bool, step=None):
+def _dispatch(config, learner, blackbox, pairs, graph: bool, step=None):
     """Sample micro-batches and submit each one's runs as soon as it is drawn;
-    returns ``(inflight, forward_s, sampling_s)``."""
+    returns ``(inflight, forward_s, sampling_s)``.
+
+    A sample's id is its position in the step, not its dataset index: a step
+    whose batch crosses an epoch boundary can hold one index twice, and results
+    (and RANSAC seeds) are keyed by id.
+    """
     mb = config.train.micro_batch_size
     inflight, forward, sampling_time = [], 0.0, 0.0
     for i in range(0, len(pairs), mb):
-        samples, tasks = learner.sample(
-            pairs[i : i + mb], ids[i : i + mb], graph=graph, step=step
-        )
+        chunk = pairs[i : i + mb]
+        ids = list(range(i, i + len(chunk)))
+        samples, tasks = learner.sample(chunk, ids, graph=graph, step=step)
         forward += learner.timings["forward"]
         sampling_time += learner.timings["sampling"]
         inflight.append((samples, blackbox.submit(tasks)))
@@ -142,19 +147,19 @@ def train_step(
         pairs, inflight = pipeline.pending.pairs, pipeline.pending.inflight
         pipeline.pending = None
     else:
-        pairs, ids = stream.next_batch(tc.batch_size)
+        pairs, _ = stream.next_batch(tc.batch_size)
         data = time.perf_counter() - t0
         inflight, forward, sampling_time = _dispatch(
-            config, learner, blackbox, pairs, ids, graph=True
+            config, learner, blackbox, pairs, graph=True
         )
     t1 = t0 + data
     if pipeline is not None and pipeline.allow:
         tp = time.perf_counter()
-        next_pairs, next_ids = stream.next_batch(tc.batch_size)
+        next_pairs, _ = stream.next_batch(tc.batch_size)
         data += time.perf_counter() - tp
         # Drawn with the weights before this step's update, for the next step.
         next_inflight, f, s = _dispatch(
-            config, learner, blackbox, next_pairs, next_ids, False, learner.step + 1
+            config, learner, blackbox, next_pairs, False, learner.step + 1
         )
         forward, sampling_time = forward + f, sampling_time + s
         pipeline.pending = Prefetch(next_pairs, next_inflight)
