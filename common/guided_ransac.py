@@ -12,9 +12,11 @@ Decisions:
   and it never asserts, unlike ``cv2.findEssentialMat`` on degenerate samples). It
   keeps only the solutions whose 5 points lie in front of both cameras, so the pool
   holds fewer wrong solutions than the public code's raw E matrices.
-- Sets with a repeated index are not solved (5 draws of 4 points have a family of
-  solutions): they give no hypothesis but are still counted, since they were drawn
-  and belong to the hypothesis pool's probability.
+- Sets with a repeated correspondence are not solved (5 draws of 4 points have a
+  family of solutions): they give no hypothesis but are still counted, since they
+  were drawn and belong to the hypothesis pool's probability. Repeats are found by
+  value, not by index: training tasks hold one correspondence at several indices
+  (matches are drawn with replacement), so 5 distinct indices can be 4 points.
 - Ties between hypotheses go to the first drawn (the public code's strict ``>``).
 - Pose: ``cv2.recoverPose`` with the winning E on the winning inlier set chooses the
   cheirality-consistent (R, t) by a vote of all inliers. As for ``opencv-ransac``,
@@ -92,8 +94,12 @@ def draw_minimal_sets(p: np.ndarray, S: int, rng: np.random.Generator) -> np.nda
 
 
 def _solve_minimal_sets(b0: np.ndarray, b1: np.ndarray, sets: np.ndarray):
-    """``[t]_x R`` ``(H, 3, 3)`` of every solution of every set without a repeat."""
-    ordered = np.sort(sets, axis=1)
+    """``[t]_x R`` ``(H, 3, 3)`` of every solution of every set without a repeated
+    correspondence (compared by value: one may sit at several indices)."""
+    # One id per distinct correspondence, so copies at other indices share it.
+    rows = np.concatenate([b0, b1], axis=1)  # (K, 6)
+    _, corr_id = np.unique(rows, axis=0, return_inverse=True)
+    ordered = np.sort(corr_id.reshape(-1)[sets], axis=1)  # (S, 5)
     distinct = (np.diff(ordered, axis=1) > 0).all(axis=1)  # (S,)
     Rs, ts = [], []
     for idx in sets[distinct]:

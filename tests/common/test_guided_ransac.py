@@ -248,3 +248,23 @@ def test_mismatched_log_weights_is_bad_input():
         pts0, pts1, EstimatorConfig(), np.zeros(29), np.random.default_rng(0)
     )
     assert not res.ok and res.reason.startswith("bad-input") and "(30,)" in res.reason
+
+
+def test_a_correspondence_held_at_two_indices_is_a_repeat():
+    """Training tasks hold one correspondence at several indices (matches are
+    drawn with replacement). Indices 0..4 below are 4 distinct correspondences (4
+    is a copy of 0); index 5 is distinct but has weight 0. Every drawn set is
+    under-determined, so none may be solved: the run fails. Compared by index,
+    the sets of 5 distinct indices (5!/5^5 of them, about 8 of 200) are solved
+    and a pose comes back from 4 points."""
+    pts0, pts1, *_ = synthetic_matches(5, 0.0, seed=8)
+    pts0 = np.vstack([pts0[:4], pts0[:1], pts0[4:]])  # (6, 2): index 4 copies 0
+    pts1 = np.vstack([pts1[:4], pts1[:1], pts1[4:]])
+    lw = np.array([0.0, 0.0, 0.0, 0.0, 0.0, -np.inf])
+    cfg = EstimatorConfig(hypotheses=200)
+    res = ngransac(pts0, pts1, cfg, lw, np.random.default_rng(0))
+    p = sampling_probabilities(lw, 6)
+    sets = draw_minimal_sets(p, 200, np.random.default_rng(0))
+    assert (np.sort(sets, axis=1) == np.arange(5)).all(axis=1).sum() > 0
+    assert not res.ok and res.reason.startswith("no-model"), res.reason
+    assert res.counts.sum() == 5 * 200 and res.counts[5] == 0
