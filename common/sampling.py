@@ -105,11 +105,33 @@ def descriptor_distances(desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tens
     return torch.sqrt(torch.clamp(2.0 - 2.0 * sim, min=1e-12))
 
 
-def mutual_nearest_neighbours(desc0: torch.Tensor, desc1: torch.Tensor) -> Matches:
+#: Key points of image 1 within this Chebyshev distance (pixels) of a match's
+#: nearest neighbour are not candidates for its second neighbour: the test
+#: procedure's NMS radius (``common.detection.NMS_RADIUS``).
+RATIO_EXCLUSION_RADIUS = 4
+
+
+def mutual_nearest_neighbours(
+    desc0: torch.Tensor,
+    desc1: torch.Tensor,
+    kpts1: torch.Tensor | None = None,
+    exclude_radius: int = RATIO_EXCLUSION_RADIUS,
+) -> Matches:
     """Mutual nearest neighbours in L2 over the ``(N, M)`` distance matrix.
 
     Ties (duplicate key points have identical descriptors) resolve to the first
     index, so a pixel drawn several times is matched at most once.
+
+    ``ratio`` is NG-RANSAC's side information, the first to the second neighbour
+    distance. Given the pixel key points of image 1, ``kpts1`` ``(M, 2)``, the
+    second neighbour is the nearest key point more than ``exclude_radius`` pixels
+    (Chebyshev) from the first: training draws key points with replacement, so
+    the nearest candidate would often be a copy of the same pixel (ratio exactly
+    1) or a neighbouring pixel (ratio near 1), inputs that the test procedure's
+    NMS never produces, and a network that reads ratio 1 as "ambiguous" would
+    down-weight the most confident key points. With no candidate left the ratio
+    is 1, as for ``M = 1``. Without ``kpts1`` every other key point is a candidate
+    (right for NMS-ed key points only).
     """
     dist = descriptor_distances(desc0, desc1)  # (N, M)
     N, M = dist.shape
@@ -123,11 +145,21 @@ def mutual_nearest_neighbours(desc0: torch.Tensor, desc1: torch.Tensor) -> Match
         mutual = nn10[nn01] == idx0
         idx0 = idx0[mutual]
         idx1 = nn01[mutual]
-        if M >= 2:
-            two = dist[idx0].topk(2, dim=1, largest=False).values  # (K, 2)
-            ratio = two[:, 0] / two[:, 1].clamp(min=1e-12)
+        rows = dist[idx0]  # (K, M)
+        if kpts1 is not None:
+            k1 = kpts1.to(rows.device)
+            near = (k1[idx1][:, None, :] - k1[None]).abs().amax(-1)  # (K, M)
+            second = rows.masked_fill(near <= exclude_radius, float("inf")).amin(1)
+        elif M >= 2:
+            second = rows.topk(2, dim=1, largest=False).values[:, 1]  # (K,)
         else:
-            ratio = torch.ones_like(idx0, dtype=dist.dtype)
+            second = torch.full_like(rows[:, 0], float("inf"))
+        first = rows.gather(1, idx1[:, None])[:, 0]
+        ratio = torch.where(
+            torch.isfinite(second),
+            first / second.clamp(min=1e-12),
+            torch.ones_like(first),
+        )
     return Matches(idx0, idx1, dist[idx0, idx1], ratio)
 
 

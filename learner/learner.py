@@ -216,7 +216,7 @@ class Learner:
         replay = Replay(pair, [idx0, idx1], [], [], []) if keep_replay else None
         logp_matches, num_mnn, num_drawn, log_weights, tasks = [], [], [], [], []
         for x in range(nX):
-            mnn = sampling.mutual_nearest_neighbours(desc0[x], desc1[x])
+            mnn = sampling.mutual_nearest_neighbours(desc0[x], desc1[x], kpts1[x])
             k = sampling.num_match_draws(len(mnn), sc.match_fraction)
             draws = sampling.sample_matches(mnn.dist, nM, k, self.generator)  # (nM, k)
             logp_matches.append(sampling.match_log_prob(mnn.dist, draws))

@@ -132,7 +132,7 @@ class Source:
             k = sampling.index_to_pixel(idx[0, 0], image.shape[1])  # (N, 2)
             kpts.append(k)
             descs.append(self.model.describe(desc_map, k[None])[0])  # (N, D)
-        mnn = sampling.mutual_nearest_neighbours(descs[0], descs[1])
+        mnn = sampling.mutual_nearest_neighbours(descs[0], descs[1], kpts[1])
         n = sampling.num_match_draws(len(mnn), self.cfg.match_fraction)
         draws = sampling.sample_matches(mnn.dist, 1, n, self.generator)[0]  # (n,)
         k0 = kpts[0][mnn.idx0][draws].cpu().numpy()

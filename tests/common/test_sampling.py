@@ -120,3 +120,21 @@ def test_duplicate_keypoints_match_once_and_distances_stay_differentiable():
 def test_mnn_empty_inputs():
     m = sampling.mutual_nearest_neighbours(torch.zeros(0, 4), torch.randn(3, 4))
     assert len(m) == 0
+
+
+def test_ratio_second_neighbour_is_a_distinct_keypoint_by_hand():
+    """Key points are drawn with replacement: image 1 holds pixel (10, 10) twice
+    and its neighbour (12, 11). The second neighbour of a match must be a
+    different key point outside the test procedure's NMS window of the first
+    (radius 4), as at test time; descriptors alone give the copy, ratio 1."""
+    desc0 = _unit([[1.0, 0.0, 0.0]])
+    desc1 = _unit([[1.0, 0.1, 0.0], [1.0, 0.1, 0.0], [1.0, 0.15, 0.0], [0.5, 1.0, 0.0]])
+    kpts1 = torch.tensor([[10.0, 10.0], [10.0, 10.0], [12.0, 11.0], [30.0, 10.0]])
+    m = sampling.mutual_nearest_neighbours(desc0, desc1, kpts1)
+    assert m.idx0.tolist() == [0] and m.idx1.tolist() == [0]
+    d = sampling.descriptor_distances(desc0, desc1)[0]
+    assert m.ratio[0].item() == pytest.approx((d[0] / d[3]).item())
+    assert m.ratio[0].item() < 0.5
+    # Nothing outside the window: no second neighbour, ratio 1 (as for M = 1).
+    alone = sampling.mutual_nearest_neighbours(desc0, desc1[:3], kpts1[:3])
+    assert alone.ratio.tolist() == [1.0]

@@ -62,3 +62,42 @@ def test_duplicate_ids_in_one_call_are_an_error():
     pair = build_dataset(cfg.data, "train")[0]
     with pytest.raises(ValueError, match="unique"):
         learner.sample([pair, pair], [3, 3])
+
+
+def test_ngransac_side_information_ignores_repeated_keypoints():
+    """The ratio the learner gives NG-RANSAC, recomputed from the model's own
+    descriptors: the second neighbour is the nearest key point of image 1 more
+    than 4 px (Chebyshev) from the first one, never a copy of the same pixel."""
+    import torch
+
+    from common import sampling
+    from common.detection import image_to_tensor
+    from common.models.ngransac import NGRansacNet
+
+    cfg = with_overrides(_config(), estimator=dict(name="ngransac"))
+    cfg = with_overrides(cfg, sampling=dict(num_keypoints=300))
+    model, _ = build_backbone(cfg.model)
+    learner = Learner(cfg, model, "cpu", ngransac=NGRansacNet())
+    pair = build_dataset(cfg.data, "train")[0]
+    (sample,), _ = learner.sample([pair], graph=False)
+    r = sample.replay
+    W = pair.image1.shape[1]
+    with torch.no_grad():
+        _, dmap0 = model(image_to_tensor(pair.image0))
+        _, dmap1 = model(image_to_tensor(pair.image1))
+    repeated = 0
+    for x, ((i0, i1), (_, _, ratio)) in enumerate(
+        zip(r.mnn, r.ngransac_inputs, strict=True)
+    ):
+        k0 = sampling.index_to_pixel(r.kpt_idx[0][x], W)
+        k1 = sampling.index_to_pixel(r.kpt_idx[1][x], W)
+        with torch.no_grad():
+            d0 = model.describe(dmap0, k0[None])[0]
+            d1 = model.describe(dmap1, k1[None])[0]
+            dist = sampling.descriptor_distances(d0, d1)  # (N, M)
+        for j, (a, b) in enumerate(zip(i0.tolist(), i1.tolist(), strict=True)):
+            near = (k1 - k1[b]).abs().max(dim=1).values <= 4
+            repeated += int(near.sum()) > 1
+            expected = dist[a, b] / dist[a][~near].min()
+            assert ratio[j] == pytest.approx(float(expected), rel=1e-5), (x, j)
+    assert repeated > 5  # the draws did put several key points in one window
