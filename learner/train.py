@@ -218,10 +218,16 @@ def _loop(config, learner, stream, runtime, run_dir, metrics_path, dashboard) ->
                 # Logged when it arrives, tagged with the version it evaluated.
                 write(learner.step, flat_metrics(summary))
                 media.on_validation(summary, learner.step)
-                bar.write(
+                line = (
                     f"validation (policy version {summary['version']}): "
                     f"AUC@10 {summary['auc']['10']:.3f}"
                 )
+                if "uniform" in summary:
+                    line += (
+                        f" (NG-RANSAC version {summary['ngransac_version']}; "
+                        f"uniform weights {summary['uniform']['auc']['10']:.3f})"
+                    )
+                bar.write(line)
 
         pipeline = Pipeline() if tc.max_staleness == 1 else None
         while learner.step < tc.iterations:
@@ -246,10 +252,12 @@ def _loop(config, learner, stream, runtime, run_dir, metrics_path, dashboard) ->
             if validator is not None and (
                 step % tc.val_every == 0 or step == tc.iterations
             ):
-                from rollout.evaluator import numpy_state_dict
+                from rollout.evaluator import broadcast_state
 
+                # Both networks: validation with NG-RANSAC runs the learner's one.
                 validator.submit(
-                    numpy_state_dict(learner.model), learner.policy_version
+                    broadcast_state(learner.model, learner.ngransac),
+                    learner.policy_version,
                 )
             collect()
             bar.update(1)

@@ -1,8 +1,12 @@
 """Validation off the learner's critical path: a plain class (no Ray) holding its own
-copy of the feature network, which the Ray evaluator actor wraps.
+copies of the networks, which the Ray evaluator actor wraps.
 
-It applies a broadcast state dict only if its version is newer than the one it
-holds, then runs the deterministic test procedure (DESIGN.md §2) on held-out pairs.
+It applies a broadcast (:func:`broadcast_state`: the feature network and, with
+``estimator.name=ngransac``, the NG-RANSAC network) only if its version is newer
+than the one it holds, then runs the deterministic test procedure (DESIGN.md §2)
+on held-out pairs. With NG-RANSAC it validates twice on the same matches and
+seeds: guided by the broadcast network (``eval/...``) and with uniform sampling
+(``eval/uniform/...``), so the dashboard shows what the network itself adds.
 """
 
 from __future__ import annotations
@@ -13,7 +17,13 @@ import torch
 from common.config import Config
 from common.data import build_dataset
 from common.data.errors import BadInputError
-from common.evaluation import NetworkMethod, eval_estimator_config, evaluate_pairs
+from common.evaluation import (
+    NetworkMethod,
+    eval_estimator_config,
+    evaluate_matches,
+    json_record,
+    pair_rng,
+)
 from common.metrics import scene_summary
 from common.models.registry import build_backbone
 
@@ -21,6 +31,21 @@ from common.models.registry import build_backbone
 def numpy_state_dict(module: torch.nn.Module) -> dict[str, np.ndarray]:
     """A CPU numpy copy of a state dict: what goes into Ray's object store once."""
     return {k: v.detach().cpu().numpy() for k, v in module.state_dict().items()}
+
+
+def broadcast_state(
+    model: torch.nn.Module, ngransac: torch.nn.Module | None = None
+) -> dict[str, dict[str, np.ndarray] | None]:
+    """What the learner broadcasts: every network an evaluator runs (DESIGN.md §3),
+    ``{"model": ..., "ngransac": ... or None}`` as numpy state dicts."""
+    return {
+        "model": numpy_state_dict(model),
+        "ngransac": numpy_state_dict(ngransac) if ngransac is not None else None,
+    }
+
+
+def _torch_state(state: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.asarray(v)) for k, v in state.items()}
 
 
 class ValidationWorker:
@@ -36,6 +61,12 @@ class ValidationWorker:
         self.model = model.eval()
         self.method = NetworkMethod(self.model, config.model.backbone)
         self.estimator = eval_estimator_config(config.estimator)
+        self.ngransac = None
+        if config.estimator.name == "ngransac":
+            from common.models.ngransac import NGRansacNet
+
+            # Its weights always come with the first broadcast.
+            self.ngransac = NGRansacNet().eval()
         dataset = build_dataset(config.data, "val")
         self.pairs, self.skipped = [], 0
         for i in range(len(dataset)):
@@ -44,47 +75,81 @@ class ValidationWorker:
             except BadInputError:
                 self.skipped += 1  # counted, not fatal: validation uses the rest
         self.version = -1
+        self.ngransac_version = -1
 
-    def load(self, state: dict[str, np.ndarray], version: int) -> bool:
-        """Apply ``state`` if ``version`` is newer than the weights held."""
+    def load(self, state: dict, version: int) -> bool:
+        """Apply a :func:`broadcast_state` if ``version`` is newer than the weights
+        held."""
         if version <= self.version:
             return False
-        self.model.load_state_dict({k: torch.from_numpy(v) for k, v in state.items()})
+        self.model.load_state_dict(_torch_state(state["model"]))
         self.version = version
+        if self.ngransac is not None and state.get("ngransac") is not None:
+            self.ngransac.load_state_dict(_torch_state(state["ngransac"]))
+            self.ngransac_version = version
         return True
 
-    def evaluate(self, state: dict[str, np.ndarray] | None, version: int) -> dict:
-        """Validation AUCs and statistics, tagged with the version they were computed
-        with (the newest seen, if ``state`` was older)."""
+    def evaluate(self, state: dict | None, version: int) -> dict:
+        """Validation AUCs and statistics, tagged with the versions of the networks
+        they were computed with (the newest seen, if ``state`` was older);
+        ``uniform`` holds the same validation with uniform NG-RANSAC weights."""
         if state is not None:
             self.load(state, version)
+        guided, uniform = [], []
+        seed = self.config.train.seed
         with torch.no_grad():
-            records = evaluate_pairs(
-                self.pairs, [self.method], self.estimator, seed=self.config.train.seed
-            )[self.method.label]
-        summary = scene_summary(records)
+            for index, pair in enumerate(self.pairs):
+                matches = self.method.match(pair)
+                rec = evaluate_matches(
+                    pair, matches, self.estimator, pair_rng(seed, index), self.ngransac
+                )
+                guided.append(json_record(rec))
+                if self.ngransac is not None:
+                    rec = evaluate_matches(
+                        pair, matches, self.estimator, pair_rng(seed, index), None
+                    )
+                    uniform.append(json_record(rec))
+        summary = _summary(guided)
         summary["version"] = self.version
+        summary["ngransac_version"] = self.ngransac_version
         summary["skipped_pairs"] = self.skipped
-        summary["errors"] = [r["error"] for r in records]
-        by_scene: dict[str, list[dict]] = {}
-        for r in records:
-            by_scene.setdefault(r["scene"], []).append(r)
-        summary["scenes"] = {
-            s: {**scene_summary(rs), "errors": [r["error"] for r in rs]}
-            for s, rs in by_scene.items()
-        }
+        if uniform:
+            summary["uniform"] = _summary(uniform)
         return summary
 
 
+def _summary(records: list[dict]) -> dict:
+    summary = scene_summary(records)
+    summary["errors"] = [r["error"] for r in records]
+    by_scene: dict[str, list[dict]] = {}
+    for r in records:
+        by_scene.setdefault(r["scene"], []).append(r)
+    summary["scenes"] = {
+        s: {**scene_summary(rs), "errors": [r["error"] for r in rs]}
+        for s, rs in by_scene.items()
+    }
+    return summary
+
+
 def flat_metrics(summary: dict) -> dict[str, float]:
-    """``eval/`` scalars of a validation summary."""
+    """``eval/`` scalars of a validation summary (``eval/uniform/`` for the
+    uniform-weights control of NG-RANSAC)."""
     out = {"eval/version": float(summary["version"]), "eval/pairs": summary["pairs"]}
-    out["eval/failures"] = float(summary["failures"])
+    if summary.get("ngransac_version", -1) >= 0:
+        out["eval/ngransac_version"] = float(summary["ngransac_version"])
+    out.update(_scalars(summary, "eval/"))
+    if "uniform" in summary:
+        out.update(_scalars(summary["uniform"], "eval/uniform/"))
+    return out
+
+
+def _scalars(summary: dict, prefix: str) -> dict[str, float]:
+    out = {f"{prefix}failures": float(summary["failures"])}
     for form in ("auc", "auc_yi"):
         for t, v in summary[form].items():
-            out[f"eval/{form}@{t}"] = float(v)
+            out[f"{prefix}{form}@{t}"] = float(v)
     for k, v in summary["stats"].items():
-        out[f"eval/{k}"] = float(v)
+        out[f"{prefix}{k}"] = float(v)
     return out
 
 
@@ -95,7 +160,7 @@ class InlineValidator:
         self.worker = ValidationWorker(config)
         self.done: list[dict] = []
 
-    def submit(self, state: dict[str, np.ndarray], version: int) -> None:
+    def submit(self, state: dict, version: int) -> None:
         self.done.append(self.worker.evaluate(state, version))
 
     def poll(self, wait: bool = False) -> list[dict]:
