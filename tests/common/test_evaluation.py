@@ -120,6 +120,26 @@ def test_ngransac_uses_the_guidance_network_and_1000_hypotheses(tum_pair):
     assert rec["error"] < 10.0  # an easy indoor pair (1 s apart)
     again = evaluate_pair(tum_pair, RootSiftMethod(), cfg, pair_rng(0, 0), guidance=net)
     assert again["error"] == rec["error"]  # deterministic given the generator
+    # Independently: the estimator called with the network's own log weights on
+    # the same matches and generator gives the same pose ...
+    import torch
+
+    from common.geometry import normalize_points
+    from common.guided_ransac import ngransac
+    from common.metrics import estimate_error
+    from common.models.ngransac import ngransac_inputs
+
+    m = RootSiftMethod().match(tum_pair)
+    pts0 = normalize_points(m.kpts0[m.idx0], tum_pair.K0)
+    pts1 = normalize_points(m.kpts1[m.idx1], tum_pair.K1)
+    with torch.no_grad():
+        lw = net(ngransac_inputs(pts0, pts1, m.ratio))[0].double().numpy()
+    assert not np.allclose(lw, lw[0])  # the network does not weight uniformly
+    direct = ngransac(pts0, pts1, cfg, lw, pair_rng(0, 0))
+    assert estimate_error(direct, tum_pair.T_0to1)[2] == pytest.approx(rec["error"])
+    # ... and without the network the same generator draws other sets.
+    uniform = evaluate_pair(tum_pair, RootSiftMethod(), cfg, pair_rng(0, 0))
+    assert uniform["error"] != pytest.approx(rec["error"], rel=1e-9, abs=0)
 
 
 def test_disk_method_on_a_small_pair(tum_pair):
