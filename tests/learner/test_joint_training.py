@@ -297,7 +297,9 @@ def test_rfp_train_with_ngransac_end_to_end(tmp_path):
     steps = [ln for ln in lines if "learner/lr_ngransac" in ln]
     assert [ln["step"] for ln in steps] == [1, 2]
     assert all(ln["learner/lr_ngransac"] == LR_NGRANSAC for ln in steps)
-    assert all(ln["learner/grad_norm_ngransac"] > 0 for ln in steps)
+    # A step whose runs all reach the loss clamp (or fail) has zero advantages and
+    # no gradient, which a 2-pair run at 96x128 can draw; the net must move anyway.
+    assert any(ln["learner/grad_norm_ngransac"] > 0 for ln in steps)
     exported = load_ngransac(out / "weights" / "ngransac.net").state_dict()
     public = load_ngransac(PUBLIC_NET).state_dict()
     ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
