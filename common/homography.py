@@ -138,15 +138,9 @@ def list_sequences(root: str | Path, exclude: tuple[str, ...] = ()) -> list[Path
     return [p for p in found if p.name not in exclude]
 
 
-def index_scaling(sx: float, sy: float) -> np.ndarray:
-    """``(3, 3)`` map of pixel centres under a resize by ``(sx, sy)``:
-    ``x -> sx (x + 0.5) - 0.5``."""
-    return np.array([[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2], [0, 0, 1.0]])
-
-
 def _resize(image: np.ndarray, max_image_dim: int | None):
-    out, S = resize_pair(image, np.eye(3), max_image_dim)
-    return out, index_scaling(S[0, 0], S[1, 1])
+    # With K = I, resize_pair returns the pixel map A itself.
+    return resize_pair(image, np.eye(3), max_image_dim)
 
 
 def read_sequence(folder: str | Path, max_image_dim: int | None = None) -> Sequence:

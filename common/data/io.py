@@ -1,11 +1,13 @@
 """Image reading, calibration and pose validation, resizing with consistent K.
 
-Pixel convention for resizing: continuous pixel coordinates with the image's top-left
-*corner* at ``(0, 0)``; pixel ``(row i, col j)`` covers ``[j, j+1) x [i, i+1)``. Under
-it, resizing a ``W x H`` image to ``W' x H'`` maps ``(u, v)`` to ``(sx u, sy v)`` with
-``sx = W'/W``, ``sy = H'/H`` exactly, so ``K' = diag(sx, sy, 1) K``. A ``K`` calibrated
-in OpenCV's convention (pixel *centres* at integers) is then off by ``0.5 (1 - s)``
-pixels after resizing, under half a pixel, far below matching noise.
+Pixel convention for resizing: OpenCV's, the one of key points (pixel indices): the
+centre of pixel ``(row i, col j)`` is the point ``(j, i)``, so the top-left pixel's
+centre is ``(0, 0)``. Resizing a ``W x H`` image to ``W' x H'`` (``sx = W'/W``,
+``sy = H'/H`` exactly) maps a point ``x`` to ``sx (x + 0.5) - 0.5`` (and likewise
+in y): the image's corners stay the corners. :func:`pixel_centre_map` is that map
+as a matrix ``A`` and ``K' = A K``; every stage that resizes (training, evaluation,
+homographies, SfM) goes through :func:`resize_pair`, so they all agree. (Scaling K
+by ``diag(sx, sy, 1)`` would shift the principal point by ``0.5 (1 - s)`` pixels.)
 """
 
 from __future__ import annotations
@@ -90,13 +92,20 @@ def validate_pose(T_0to1, file: str | Path, field: str = "T_0to1") -> np.ndarray
     return out
 
 
+def pixel_centre_map(sx: float, sy: float) -> np.ndarray:
+    """``(3, 3)`` map of pixel coordinates under a resize by ``(sx, sy)``:
+    ``x -> sx (x + 0.5) - 0.5``, ``y -> sy (y + 0.5) - 0.5`` (module docstring)."""
+    return np.array([[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2], [0, 0, 1.0]])
+
+
 def resize_pair(
     image: np.ndarray, K: np.ndarray, max_image_dim: int | None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Downscale so the longer side is at most ``max_image_dim``, with K scaled.
+    """Downscale so the longer side is at most ``max_image_dim``, with K mapped.
 
-    Never upscales; None leaves both unchanged. See the module docstring for the
-    pixel convention (``K' = diag(sx, sy, 1) K``).
+    Never upscales; None leaves both unchanged. Returns the image and
+    ``A K`` with ``A`` from :func:`pixel_centre_map` (pass ``K = I`` for ``A``
+    itself, e.g. to map homographies or key points).
     """
     if max_image_dim is None:
         return image, K
@@ -110,8 +119,8 @@ def resize_pair(
     # INTER_AREA averages the covered source area: no aliasing when shrinking.
     resized = cv2.resize(image, (W_new, H_new), interpolation=cv2.INTER_AREA)
     # Per-axis factors from the rounded size keep K exact for the actual image.
-    S = np.diag([W_new / W, H_new / H, 1.0])
-    return resized, S @ np.asarray(K, dtype=np.float64)
+    A = pixel_centre_map(W_new / W, H_new / H)
+    return resized, A @ np.asarray(K, dtype=np.float64)
 
 
 def resize_images(pair: Pair, max_image_dim: int | None) -> Pair:

@@ -1,4 +1,7 @@
-"""read_image, validation of K and poses, resize_pair's K scaling."""
+"""read_image, validation of K and poses, resize_pair's K scaling.
+
+Pixel convention throughout: OpenCV's, the one of key points (pixel indices): the
+centre of pixel (row i, col j) is the point (j, i)."""
 
 from __future__ import annotations
 
@@ -20,15 +23,15 @@ K = np.array([[500.0, 0.0, 310.0], [0.0, 480.0, 245.0], [0.0, 0.0, 1.0]])
 
 
 def _blob_image(H: int, W: int, centre: np.ndarray, sigma: float) -> np.ndarray:
-    """A Gaussian blob in continuous coordinates (pixel (i, j) = point (j+.5, i+.5))."""
-    jj, ii = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    """A Gaussian blob in continuous coordinates (pixel (i, j) = point (j, i))."""
+    jj, ii = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
     r2 = (jj - centre[0]) ** 2 + (ii - centre[1]) ** 2
     return (255 * np.exp(-r2 / (2 * sigma**2))).astype(np.float32)
 
 
 def _centroid(image: np.ndarray) -> np.ndarray:
     H, W = image.shape[:2]
-    jj, ii = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    jj, ii = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
     w = image.astype(np.float64)
     return np.array([(w * jj).sum() / w.sum(), (w * ii).sum() / w.sum()])
 
@@ -56,8 +59,9 @@ def test_resize_keeps_aspect_and_never_upscales():
     assert same.shape == image.shape and np.array_equal(K_same, K)
     small, K_small = resize_pair(image, K, 150)
     assert small.shape == (50, 150, 3)
-    np.testing.assert_allclose(K_small[0], K[0] * 150 / 301)
-    np.testing.assert_allclose(K_small[1], K[1] * 50 / 100)
+    sx, sy = 150 / 301, 50 / 100
+    np.testing.assert_allclose(K_small[0], [500 * sx, 0, sx * (310 + 0.5) - 0.5])
+    np.testing.assert_allclose(K_small[1], [0, 480 * sy, sy * (245 + 0.5) - 0.5])
     with pytest.raises(ValueError):
         resize_pair(image, K, 0)
 
@@ -72,7 +76,8 @@ def test_resize_images_resizes_both_sides():
     )
     out = resize_images(pair, 100)
     assert out.image0.shape == (100, 50, 3) and out.image1.shape == (50, 80, 3)
-    np.testing.assert_allclose(out.K0[:2], K[:2] * 0.5)
+    half = [[250.0, 0.0, 0.5 * 310.5 - 0.5], [0.0, 240.0, 0.5 * 245.5 - 0.5]]
+    np.testing.assert_allclose(out.K0[:2], half)
     np.testing.assert_array_equal(out.K1, K)
     assert resize_images(pair, None) is pair
 
@@ -164,3 +169,17 @@ def test_bad_input_error_pickles():
         "a/b.h5:3: field K: singular matrix",
     )
     assert isinstance(copy, ValueError)
+
+
+def test_resize_keeps_the_principal_point_on_the_same_scene_point_by_hand():
+    """8x8 halved to 4x4: the image centre is pixel 3.5 before and 1.5 after
+    (pixel centres at integers: x' = s (x + 0.5) - 0.5), not s * 3.5 = 1.75."""
+    image = np.zeros((8, 8, 3), np.uint8)
+    K8 = np.array([[10.0, 0.0, 3.5], [0.0, 10.0, 3.5], [0.0, 0.0, 1.0]])
+    small, K4 = resize_pair(image, K8, 4)
+    assert small.shape == (4, 4, 3)
+    np.testing.assert_allclose(K4, [[5.0, 0, 1.5], [0, 5.0, 1.5], [0, 0, 1]])
+    # Pixel 0 of the small image covers source pixels 0 and 1: its centre, 0,
+    # is source point 0.5. resize_pair with K = I returns that map.
+    _, A = resize_pair(image, np.eye(3), 4)
+    np.testing.assert_allclose(A @ [0.5, 0.5, 1.0], [0.0, 0.0, 1.0])

@@ -151,5 +151,8 @@ def test_dataset_caches_and_resizes():
     assert pair.name == "synthetic_000041"
     assert pair.image0.shape == (120, 160, 3)
     full = render_pair(41, H, W)
-    np.testing.assert_allclose(pair.K0[:2], full.K0[:2] * 0.5)
+    # Halved, pixel centres at integers: f' = f / 2, c' = (c + 0.5) / 2 - 0.5.
+    expected = full.K0[:2] * 0.5
+    expected[:, 2] = (full.K0[:2, 2] + 0.5) * 0.5 - 0.5
+    np.testing.assert_allclose(pair.K0[:2], expected)
     np.testing.assert_array_equal(pair.T_0to1, full.T_0to1)
