@@ -144,8 +144,12 @@ def opencv_estimate(
     pts0, pts1 = as_points(pts0), as_points(pts1)
     if reason := check_inputs(pts0, pts1):
         return failure(reason, len(pts0))
-    # cv2.RANSAC (OpenCV 5.1) seeds its sampler internally and is deterministic
-    # anyway; the global seed keeps runs repeatable should that ever change.
+    # OpenCV 5.1 seeds its RANSAC sampler internally (cv2.setRNGSeed does not reach
+    # it), so every call on the same points draws the same samples. Its samples
+    # are indices into the list, so a permutation drawn from ``rng`` makes the
+    # seed take effect: repeated evaluations then measure RANSAC's own variance.
+    perm = rng.permutation(len(pts0))
+    pts0, pts1 = np.ascontiguousarray(pts0[perm]), np.ascontiguousarray(pts1[perm])
     cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
     identity = np.eye(3)
     try:
@@ -175,7 +179,9 @@ def opencv_estimate(
     if best is None or best[0] == 0:
         return failure("no-model: no inlier passes the cheirality check", len(pts0))
     _, R, t, pose_mask = best
-    return finish(R, t, pose_mask.reshape(-1) > 0)
+    inliers = np.zeros(len(perm), dtype=bool)
+    inliers[perm] = pose_mask.reshape(-1) > 0  # back to the caller's order
+    return finish(R, t, inliers)
 
 
 @register("opencv-ransac")

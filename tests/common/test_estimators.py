@@ -119,7 +119,9 @@ def test_recovers_known_pose(name, scene):
 @pytest.mark.parametrize("name", ESTIMATORS)
 def test_median_error_over_scenes(name):
     errors = []
-    for seed in range(5):
+    # 15 scenes: over 5 the median of OpenCV's error (about 0.37 deg over 30
+    # scenes) still depends on which samples the seeds draw.
+    for seed in range(15):
         sc = make_scene(seed=seed)
         pts0, pts1 = normalised(sc)
         T = sc["T_0to1"]
@@ -257,3 +259,21 @@ def test_same_seed_same_result(name, scene):
     np.testing.assert_array_equal(a.R, b.R)
     np.testing.assert_array_equal(a.t, b.t)
     np.testing.assert_array_equal(a.inliers, b.inliers)
+
+
+@pytest.mark.parametrize("name", ESTIMATORS)
+def test_the_seed_takes_effect(name, scene):
+    """Other seeds, other samples: RANSAC's own variance must be measurable
+    (``rfp eval --seed``). OpenCV 5.1 seeds its sampler internally, so its
+    estimators take the seed through the order of the correspondences; the
+    inlier mask still refers to the caller's order."""
+    pts0, pts1 = normalised(scene)
+    results = [
+        estimate(name, pts0, pts1, rng=np.random.default_rng(s)) for s in range(4)
+    ]
+    assert all(r.ok for r in results)
+    rotations = {r.R.tobytes() for r in results}
+    assert len(rotations) > 1, "every seed gave the same pose"
+    for r in results:  # the mask is in the input order: its points are inliers
+        assert scene["inlier"][r.inliers].mean() > 0.97  # scrambled: about 0.7
+        assert r.inliers.sum() > 0.5 * scene["inlier"].sum()

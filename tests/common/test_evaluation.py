@@ -40,9 +40,13 @@ def tum_pair():
     return PairsDataset(TUM, max_image_dim=320)[0]
 
 
-def _independent_error(pair, k0, k1):
+def _independent_error(pair, k0, k1, rng):
     """OpenCV end to end: undistortPoints, RANSAC 5-point, recoverPose, and the
-    angles via Rodrigues and |cos| (Yi et al.'s sign-invariant form)."""
+    angles via Rodrigues and |cos| (Yi et al.'s sign-invariant form). OpenCV's
+    samples depend on the order of the points, and the estimator takes its seed
+    through a permutation, its generator's first draw: the same one here."""
+    perm = rng.permutation(len(k0))
+    k0, k1 = k0[perm], k1[perm]
     p0 = cv2.undistortPoints(k0.reshape(-1, 1, 2), pair.K0, None).reshape(-1, 2)
     p1 = cv2.undistortPoints(k1.reshape(-1, 1, 2), pair.K1, None).reshape(-1, 2)
     E, mask = cv2.findEssentialMat(
@@ -74,7 +78,7 @@ def test_rootsift_ransac_pair_matches_direct_opencv(which, reichstag, tum_pair):
     vis = rec["vis"]
     assert rec["matches"] == len(vis["kpts0"]) > 20
     assert not rec["failed"] and rec["reason"] == ""
-    e_R, e_t = _independent_error(pair, vis["kpts0"], vis["kpts1"])
+    e_R, e_t = _independent_error(pair, vis["kpts0"], vis["kpts1"], pair_rng(0, 0))
     assert rec["err_R"] == pytest.approx(e_R, abs=1e-3)
     assert rec["err_t"] == pytest.approx(e_t, abs=1e-3)
     assert rec["error"] == pytest.approx(max(e_R, e_t), abs=1e-3)
@@ -204,7 +208,8 @@ def _kornia_disk_pipeline(pair, weights):
     # index, as mutual_nearest_neighbours does (kornia returns another order).
     idxs = idxs.numpy()[np.argsort(idxs.numpy()[:, 0])]
     k0, k1 = kpts[0][idxs[:, 0]], kpts[1][idxs[:, 1]]
-    return len(kpts[0]), len(kpts[1]), len(idxs), _independent_error(pair, k0, k1)
+    errors = _independent_error(pair, k0, k1, pair_rng(0, 0))
+    return len(kpts[0]), len(kpts[1]), len(idxs), errors
 
 
 def test_disk_pair_matches_kornia_and_opencv_pipeline(tum_pair):
