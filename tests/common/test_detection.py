@@ -114,12 +114,31 @@ def test_mnn_of_an_image_with_itself_is_the_identity(disk, crop):
 
 
 def test_superpoint_threshold_is_applied():
+    """The paper's threshold 0.00015 decides which local maxima survive. Random
+    weights give every pixel about 1/65, far above it; a strong dustbin (its
+    logit raised by 8.7 and made 50x more sensitive to the image) pulls the
+    scores to 1.1e-4 .. 1.6e-4, across it. The result must then equal an
+    independent selection (loops) at exactly that threshold, which removes some
+    local maxima and keeps others."""
     torch.manual_seed(0)
-    model = SuperPoint().eval()  # random weights: scores near 1/65 everywhere
+    model = SuperPoint().eval()
+    with torch.no_grad():
+        model.convPb.weight[64].mul_(50.0)
+        model.convPb.bias[64] = 8.7
     image = (np.random.default_rng(0).random((64, 80, 3)) * 255).astype(np.uint8)
-    det = detect(model, image, max_keypoints=2000)
     assert model.test_threshold == 0.00015
-    assert (det.scores >= 0.00015).all()
-    assert det.desc.shape[1] == 256
+    det = detect(model, image, max_keypoints=2000)
+    with torch.no_grad():
+        score, _ = model(torch.from_numpy(image).permute(2, 0, 1)[None] / 255.0)
+        scores = model.detection_scores(score)[0, :64, :80].numpy()
+    maxima = _nms_loops(scores, 4)
+    maxima[:4], maxima[-4:], maxima[:, :4], maxima[:, -4:] = (False,) * 4
+    above = maxima & (scores >= 0.00015)
+    assert above.sum() > 5 and (maxima & ~above).sum() > 5  # the threshold bites
+    ys, xs = np.nonzero(above)
+    order = np.argsort(-scores[ys, xs], kind="stable")
+    assert det.kpts.numpy().tolist() == np.stack([xs, ys], 1)[order].tolist()
+    assert det.scores.numpy() == pytest.approx(scores[ys, xs][order])
+    assert det.desc.shape == (len(det), 256)
     none = detect(model, image, threshold=1.0)  # no softmax score reaches 1
     assert len(none) == 0 and none.desc.shape[0] == 0
