@@ -67,11 +67,29 @@ def test_batched_match_sampling_shapes_and_empty():
     assert sampling.num_match_draws(1, 0.5) == 0
 
 
+class _TorchCalls(torch.overrides.TorchFunctionMode):
+    """Records the name of every torch function and tensor method called."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.names: list[str] = []
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        self.names.append(getattr(func, "__name__", str(func)))
+        return func(*args, **(kwargs or {}))
+
+
 def test_sampling_on_full_resolution_map_is_one_call():
-    """600 draws from a 1000x1500 map: shape and range (vectorised, no per-draw
-    copies; speed itself is the benchmark's business)."""
+    """600 draws x 3 samples from a 1000x1500 map: one multinomial call on the
+    map's device for all of them, a handful of torch calls in all, and no copy
+    to the host (no .cpu(), .numpy(), .item(), .tolist()); a loop per draw or a
+    CPU copy of the map fails here. Speed itself is the benchmark's business."""
     log_density = sampling.keypoint_log_density(torch.randn(1, 1000, 1500))
-    idx = sampling.sample_keypoints(log_density, 3, 600)
+    with _TorchCalls() as calls:
+        idx = sampling.sample_keypoints(log_density, 3, 600)
+    assert calls.names.count("multinomial") == 1, calls.names
+    assert not {"cpu", "numpy", "item", "tolist", "to"} & set(calls.names)
+    assert len(calls.names) < 10, calls.names
     assert idx.shape == (1, 3, 600)
     assert int(idx.max()) < 1000 * 1500
     kpts = sampling.index_to_pixel(idx, 1500)
