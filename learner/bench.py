@@ -404,7 +404,7 @@ def _run(cfg: BenchConfig, out_path: Path, counts, sizes, total: int) -> Path:
 
     from learner.bench_report import headline, markdown, meta
     from learner.blackbox import peak_rss_mb
-    from rollout.actor import start_ray
+    from rollout.actor import start_ray, stop_ray
 
     report: dict = {"meta": meta(cfg, counts, _load())}
     timing: dict[str, float] = {}
@@ -460,7 +460,7 @@ def _run(cfg: BenchConfig, out_path: Path, counts, sizes, total: int) -> Path:
         for pool in pools.values():
             pool.close()
         if started:
-            ray.shutdown()
+            stop_ray()
     t0 = time.perf_counter()
     report["reference"] = reference_section(cfg, dataset, bar)
     timing["reference"] = time.perf_counter() - t0

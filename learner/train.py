@@ -115,9 +115,9 @@ class Runtime:
             self.blackbox.close()
         torch.set_num_threads(self.torch_threads)
         if self.started_ray:
-            import ray
+            from rollout.actor import stop_ray
 
-            ray.shutdown()
+            stop_ray()
 
 
 def main(

@@ -20,12 +20,12 @@ def ray_local():
     end of the session."""
     import ray
 
-    from rollout.actor import start_ray
+    from rollout.actor import start_ray, stop_ray
 
     started = start_ray("local", num_cpus=3)
     yield ray
     if started:
-        ray.shutdown()
+        stop_ray()
 
 
 @pytest.fixture
@@ -38,3 +38,17 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+#: Ray's default token file: a local instance or test writing there would make the
+#: suite's result depend on what the user's home directory holds.
+HOME_TOKEN = Path.home() / ".ray" / "auth_token"
+_HOME_TOKEN_BEFORE = HOME_TOKEN.exists()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if HOME_TOKEN.exists() and not _HOME_TOKEN_BEFORE:
+        session.config.get_terminal_writer().line(
+            f"FAILED: the tests wrote a Ray token into {HOME_TOKEN}", red=True
+        )
+        session.exitstatus = 1
