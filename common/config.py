@@ -137,6 +137,10 @@ class WandbConfig:
     """Run group."""
     tags: tuple[str, ...] = ()
     """Run tags."""
+    api_key_file: str | None = None
+    """File on the driver's node holding the W&B API key, read there by the driver
+    when ``WANDB_API_KEY`` is unset (online and auto modes); a path, so the key
+    itself never enters the config, the job's metadata or the run directory."""
     image_every: int = 15
     """Every this many steps (and at step 0): pictures of a fixed validation pair
     (matches, heat map and its change since step 0) and a pose-error histogram, to

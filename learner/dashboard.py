@@ -106,6 +106,28 @@ def check_credentials(timeout_s: float | None = None) -> str | None:
 _VERIFIED: set = set()
 
 
+def load_api_key(wc: WandbConfig) -> None:
+    """Read ``wandb.api_key_file`` into this process's ``WANDB_API_KEY`` (unless the
+    environment already has a key): the driver's process only; Ray's actors are
+    started by their node, not by the driver, and never see it.
+
+    Raises:
+        WandbLoginError: the file cannot be read or is empty.
+    """
+    if not wc.api_key_file or os.environ.get("WANDB_API_KEY"):
+        return
+    path = Path(wc.api_key_file).expanduser()
+    try:
+        key = path.read_text().strip()
+    except OSError as e:
+        raise WandbLoginError(
+            f"wandb.api_key_file: cannot read {path}: {e.strerror}"
+        ) from None
+    if not key:
+        raise WandbLoginError(f"wandb.api_key_file: {path} is empty")
+    os.environ["WANDB_API_KEY"] = key
+
+
 def resolve_mode(mode: str, timeout_s: float | None = None) -> str:
     """``online``, ``offline`` or ``disabled`` for a configured ``wandb.mode``.
 
@@ -145,6 +167,8 @@ class Dashboard:
     def __init__(
         self, config: Config, run_dir: Path, timeout_s: float | None = None
     ) -> None:
+        if config.wandb.mode in ("online", "auto"):
+            load_api_key(config.wandb)
         self.mode = resolve_mode(config.wandb.mode, timeout_s)
         self.run = None
         self.first_step = 0

@@ -4,6 +4,8 @@ fail-fast online mode, ``rfp eval --wandb``."""
 from __future__ import annotations
 
 import json
+import os
+import socket
 import time
 from pathlib import Path
 
@@ -12,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from common.config import load_config, to_dict
+from common.config import WandbConfig, load_config, to_dict
 from common.data import build_dataset
 from common.models.registry import build_backbone
 from common.viz import keypoint_distribution
@@ -22,6 +24,7 @@ from learner.dashboard import (
     Dashboard,
     WandbLoginError,
     finish,
+    load_api_key,
     read_wandb_file,
     resolve_mode,
     wandb_history,
@@ -183,17 +186,52 @@ def test_online_with_invalid_api_key_fails_fast(tmp_path, no_credentials, monkey
     with pytest.raises(WandbLoginError, match="API key is invalid.*40"):
         Dashboard(cfg, tmp_path / "a")
     assert time.perf_counter() - t0 < 2.0
-    # Well formed, but no server can confirm it here (no network): the check gives
-    # up after WANDB_HTTP_TIMEOUT seconds instead of wandb's minute-long init.
-    monkeypatch.setenv("WANDB_API_KEY", "0123456789abcdef" * 3)
-    monkeypatch.setenv("WANDB_HTTP_TIMEOUT", "2")
-    t0 = time.perf_counter()
-    with pytest.raises(WandbLoginError, match="could not be verified"):
-        Dashboard(cfg, tmp_path / "b")
-    assert time.perf_counter() - t0 < 8.0
+    # Well formed, but the server never answers (a socket on loopback that accepts
+    # and stays silent, so no traffic leaves this machine): the check gives up
+    # after WANDB_HTTP_TIMEOUT seconds instead of wandb's minute-long init.
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen(8)
+        monkeypatch.setenv(
+            "WANDB_BASE_URL", f"http://127.0.0.1:{silent.getsockname()[1]}"
+        )
+        monkeypatch.setenv("WANDB_API_KEY", "0123456789abcdef" * 3)
+        monkeypatch.setenv("WANDB_HTTP_TIMEOUT", "2")
+        t0 = time.perf_counter()
+        with pytest.raises(WandbLoginError, match="could not be verified|did not"):
+            Dashboard(cfg, tmp_path / "b")
+        assert time.perf_counter() - t0 < 10.0
     assert resolve_mode("offline") == "offline"  # never asks the server
     with pytest.raises(ValueError, match="wandb.mode: unknown mode 'onlin'"):
         resolve_mode("onlin")
+
+
+def test_api_key_file_is_read_by_the_driver_only_when_needed(
+    tmp_path, no_credentials, monkeypatch
+):
+    key = tmp_path / "wandb_api_key"
+    key.write_text("k" * 40 + "\n")
+    # Empty counts as unset; monkeypatch then removes what load_api_key sets.
+    monkeypatch.setenv("WANDB_API_KEY", "")
+    load_api_key(WandbConfig(api_key_file=str(key)))
+    assert os.environ["WANDB_API_KEY"] == "k" * 40
+    # A key already in the environment wins over the file.
+    monkeypatch.setenv("WANDB_API_KEY", "e" * 40)
+    load_api_key(WandbConfig(api_key_file=str(key)))
+    assert os.environ["WANDB_API_KEY"] == "e" * 40
+    monkeypatch.delenv("WANDB_API_KEY")
+    with pytest.raises(WandbLoginError, match="wandb.api_key_file: cannot read .*nope"):
+        load_api_key(WandbConfig(api_key_file=str(tmp_path / "nope")))
+    (tmp_path / "empty").write_text(" \n")
+    with pytest.raises(WandbLoginError, match="empty"):
+        load_api_key(WandbConfig(api_key_file=str(tmp_path / "empty")))
+    # Offline and disabled runs never read it (a missing file is no error there),
+    # and the path, not the key, is what the run directory keeps.
+    cfg = _config(
+        tmp_path, "wandb.mode=disabled", f"wandb.api_key_file={tmp_path / 'nope'}"
+    )
+    Dashboard(cfg, tmp_path / "d").close()
+    assert "WANDB_API_KEY" not in os.environ
 
 
 def test_auto_mode_is_offline_without_api_key(tmp_path, no_credentials):
