@@ -23,3 +23,6 @@ train:
   val_every: 2000
 wandb:
   mode: online
+  # Read on the head by the driver when WANDB_API_KEY is not in its environment
+  # (deploy/README.md: wandb credentials); never sent with the job.
+  api_key_file: ~/.rfp/wandb_api_key
