@@ -1,6 +1,8 @@
 """Pairs with intrinsics and ground-truth pose: Yi et al. scenes, pairs-with-gt files,
-synthetic piecewise-planar scenes, behind one :func:`build_dataset`."""
+COLMAP models, transforms.json (nerf) scenes, synthetic piecewise-planar scenes,
+behind one :func:`build_dataset`."""
 
+from common.data.colmap import ColmapDataset, PairBounds
 from common.data.dataset import (
     SOURCES,
     PairDataset,
@@ -16,6 +18,7 @@ from common.data.io import (
     validate_calibration,
     validate_pose,
 )
+from common.data.nerf import NerfDataset
 from common.data.pairs import PairsDataset
 from common.data.synthetic import SyntheticDataset, render_pair
 from common.data.yi import YiDataset
@@ -23,6 +26,9 @@ from common.data.yi import YiDataset
 __all__ = [
     "SOURCES",
     "BadInputError",
+    "ColmapDataset",
+    "NerfDataset",
+    "PairBounds",
     "PairDataset",
     "PairsDataset",
     "SyntheticDataset",
