@@ -24,11 +24,21 @@ class ConfigError(ValueError):
 @dataclass(frozen=True)
 class DataConfig:
     source: str = "synthetic"
-    """Training data: ``synthetic`` (generated scenes), ``yi`` or ``pairs``."""
+    """Training data: ``synthetic`` (generated scenes), ``yi``, ``pairs``,
+    ``colmap`` (a COLMAP model) or ``nerf`` (a transforms.json scene)."""
     path: str | None = None
-    """Folder of the Yi et al. or pairs-with-gt data (not used for synthetic)."""
+    """Folder of the Yi, pairs-with-gt, COLMAP or nerf data (not for synthetic)."""
     vis_threshold: float = 0.05
     """Yi layout: keep pairs whose covisibility value exceeds this."""
+    min_overlap: float | None = None
+    """colmap/nerf: least overlap of a pair (shared 3D points over the smaller
+    view's); None: the reader's default (colmap 0.1, nerf 0.3)."""
+    max_overlap: float | None = None
+    """colmap/nerf: most overlap of a pair; None: the default (colmap 0.9, nerf 1)."""
+    min_angle: float | None = None
+    """colmap/nerf: least angle between the optical axes, degrees; None: 5."""
+    max_angle: float | None = None
+    """colmap/nerf: most angle between the optical axes, degrees; None: 40."""
     max_image_dim: int | None = None
     """Resize so the longer side is at most this (K scaled); None keeps the size."""
     synthetic_pairs: int = 64

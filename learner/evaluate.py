@@ -56,7 +56,7 @@ from learner.eval_report import (
     write_report,
 )
 
-FORMATS = ("yi", "pairs", "synthetic")
+FORMATS = ("yi", "pairs", "colmap", "nerf", "synthetic")
 
 
 COMMAND = "eval"
@@ -66,11 +66,13 @@ HELP = "evaluate feature networks for relative pose with the paper's protocol"
 @dataclass(frozen=True)
 class EvalConfig:
     data: tuple[str, ...] = ()
-    """Data folders, each ``[outdoor:|indoor:]PATH`` (``synthetic`` as PATH with
-    --format synthetic); untagged folders count in the "all" mean only."""
+    """Data folders, each ``[outdoor:|indoor:][FORMAT:]PATH`` with FORMAT yi, pairs,
+    colmap or nerf (``synthetic`` as PATH with --format synthetic); untagged
+    folders count in the "all" mean only."""
     format: str | None = None
-    """Layout of every folder: yi, pairs or synthetic; None detects it from the
-    files (images.txt + calibration.txt: yi; pairs_with_gt.txt: pairs)."""
+    """Layout of every folder without a FORMAT: prefix: yi, pairs, colmap, nerf or
+    synthetic; None detects it from the files (images.txt + calibration.txt: yi;
+    pairs_with_gt.txt: pairs; transforms.json: nerf; a COLMAP model: colmap)."""
     vis_threshold: float = 0.05
     """Yi layout only: keep pairs whose covisibility exceeds this."""
     features: tuple[str, ...] = ()
@@ -110,6 +112,7 @@ class EvalConfig:
 class DataSpec:
     kind: str  # outdoor, indoor or "" (untagged)
     path: str
+    format: str | None = None  # a FORMAT: prefix, else None
 
 
 @dataclass(frozen=True)
@@ -120,13 +123,17 @@ class MethodSpec:
 
 
 def parse_data(text: str) -> DataSpec:
-    """``outdoor:PATH``, ``indoor:PATH`` or ``PATH``."""
-    head, sep, tail = text.partition(":")
+    """``[outdoor:|indoor:][FORMAT:]PATH``, e.g. ``indoor:colmap:scenes/room``."""
+    kind, fmt, rest = "", None, text
+    head, sep, tail = rest.partition(":")
     if sep and head in KINDS:
-        if not tail:
-            raise ValueError(f"--data {text!r}: empty path after {head}:")
-        return DataSpec(head, tail)
-    return DataSpec("", text)
+        kind, rest = head, tail
+        head, sep, tail = rest.partition(":")
+    if sep and head in FORMATS and head != "synthetic":
+        fmt, rest = head, tail
+    if not rest:
+        raise ValueError(f"--data {text!r}: empty path")
+    return DataSpec(kind, rest, fmt)
 
 
 def parse_methods(specs: tuple[str, ...], weights: str | None) -> list[MethodSpec]:
@@ -182,7 +189,7 @@ def open_dataset(spec: DataSpec, cfg: EvalConfig):
     """The dataset of one ``--data`` entry (indexable, with ``scene``)."""
     from common.data import SyntheticDataset, open_folder
 
-    fmt = cfg.format
+    fmt = spec.format or cfg.format
     if fmt is None and spec.path == "synthetic":
         fmt = "synthetic"
     if fmt == "synthetic":
@@ -375,6 +382,8 @@ single method (--features disk --weights PATH).
 data: repeat --data, each tagged outdoor: or indoor: for the per-kind means, e.g.
   --data outdoor:../shared/data/reichstag/test
   --data indoor:../shared/data/tum_fr3_office
+and optionally given a layout (else detected from the files):
+  --data indoor:colmap:../shared/data/train/room --data nerf:../shared/data/train/fox
 """
 
 
@@ -384,7 +393,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = _HELP_EPILOG
     a = parser.add_argument
-    a("--data", action="append", default=[], metavar="[KIND:]PATH", help=docs["data"])
+    a(
+        "--data",
+        action="append",
+        default=[],
+        metavar="[KIND:][FORMAT:]PATH",
+        help=docs["data"],
+    )
     a("--format", choices=FORMATS, help=docs["format"])
     a("--vis-threshold", type=float, default=0.05, help=docs["vis_threshold"])
     add_feature_arguments(a, docs)

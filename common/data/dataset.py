@@ -1,23 +1,27 @@
 """One entry point from a :class:`DataConfig` to a dataset of pairs.
 
-Validation data: ``cfg.val_path`` (Yi or pairs layout, detected) when given, whatever
+Validation data: ``cfg.val_path`` (any folder layout, detected) when given, whatever
 the training source; otherwise ``cfg.synthetic_val_pairs`` synthetic pairs whose seeds
 are disjoint from the training ones.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 from common.config import ConfigError, DataConfig
+from common.data import colmap, nerf
+from common.data.colmap_model import find_model
 from common.data.errors import BadInputError
 from common.data.pairs import PAIRS_FILE, PairsDataset
 from common.data.synthetic import SyntheticDataset
 from common.data.yi import YiDataset
 from common.types import Pair
 
-SOURCES = ("synthetic", "yi", "pairs")
+SOURCES = ("synthetic", "yi", "pairs", "colmap", "nerf")
+LAYOUTS = ("yi", "pairs", "colmap", "nerf")
 SPLITS = ("train", "val")
 # Seeds of split s of config seed c: c * 2 * STRIDE + s * STRIDE + index, so the
 # train and val scenes never coincide, for any config seed.
@@ -38,7 +42,9 @@ class PairDataset(Protocol):
 
 
 def detect_layout(path: str | Path) -> str:
-    """``"yi"`` (images.txt + calibration.txt) or ``"pairs"`` (pairs_with_gt.txt)."""
+    """``"yi"`` (images.txt + calibration.txt), ``"pairs"`` (pairs_with_gt.txt),
+    ``"nerf"`` (transforms.json) or ``"colmap"`` (cameras + images, ``.bin`` or
+    ``.txt``, in the folder, ``sparse/0`` or ``sparse``)."""
     path = Path(path)
     if not path.is_dir():
         raise BadInputError(path, "path", "not a directory")
@@ -46,12 +52,28 @@ def detect_layout(path: str | Path) -> str:
         return "yi"
     if (path / PAIRS_FILE).is_file():
         return "pairs"
+    if (path / nerf.TRANSFORMS_FILE).is_file():
+        return "nerf"
+    if find_model(path) is not None:
+        return "colmap"
     raise BadInputError(
         path,
         "layout",
-        "unknown data layout: expected images.txt + calibration.txt (Yi et al.) "
-        f"or {PAIRS_FILE} (pairs with ground truth)",
+        "unknown data layout: expected images.txt + calibration.txt (Yi et al.), "
+        f"{PAIRS_FILE} (pairs with ground truth), {nerf.TRANSFORMS_FILE} (nerf) "
+        "or a COLMAP model (cameras.bin/txt + images.bin/txt, also in sparse/0)",
     )
+
+
+def pair_bounds(layout: str, cfg: DataConfig | None = None) -> colmap.PairBounds:
+    """The colmap/nerf pair criteria: the reader's defaults, overridden by the
+    configuration's fields that are not None."""
+    bounds = nerf.DEFAULT_PAIRS if layout == "nerf" else colmap.DEFAULT_PAIRS
+    if cfg is None:
+        return bounds
+    names = ("min_overlap", "max_overlap", "min_angle", "max_angle")
+    given = {k: getattr(cfg, k) for k in names if getattr(cfg, k) is not None}
+    return replace(bounds, **given)
 
 
 def open_folder(
@@ -59,14 +81,20 @@ def open_folder(
     layout: str | None = None,
     vis_threshold: float = 0.05,
     max_image_dim: int | None = None,
-) -> YiDataset | PairsDataset:
-    """The dataset in a folder; ``layout`` None detects it."""
+    bounds: colmap.PairBounds | None = None,
+) -> PairDataset:
+    """The dataset in a folder; ``layout`` None detects it. ``bounds``: the pair
+    criteria of the colmap and nerf layouts (None: their defaults)."""
     layout = layout or detect_layout(path)
     if layout == "yi":
         return YiDataset(path, vis_threshold, max_image_dim)
     if layout == "pairs":
         return PairsDataset(path, max_image_dim=max_image_dim)
-    raise ValueError(f"unknown layout {layout!r}; choices: yi, pairs")
+    if layout in ("colmap", "nerf"):
+        bounds = bounds or pair_bounds(layout)
+        reader = colmap.ColmapDataset if layout == "colmap" else nerf.NerfDataset
+        return reader(path, bounds, max_image_dim)
+    raise ValueError(f"unknown layout {layout!r}; choices: {', '.join(LAYOUTS)}")
 
 
 def synthetic_seed(cfg: DataConfig, split: str) -> int:
@@ -83,7 +111,14 @@ def build_dataset(cfg: DataConfig, split: str) -> PairDataset:
             f"data.source: unknown source {cfg.source!r}; choices: {', '.join(SOURCES)}"
         )
     if split == "val" and cfg.val_path is not None:
-        return open_folder(cfg.val_path, None, cfg.vis_threshold, cfg.max_image_dim)
+        found = detect_layout(cfg.val_path)
+        return open_folder(
+            cfg.val_path,
+            found,
+            cfg.vis_threshold,
+            cfg.max_image_dim,
+            pair_bounds(found, cfg),
+        )
     if split == "train" and cfg.source != "synthetic":
         if cfg.path is None:
             raise ConfigError(f"data.path: required for data.source={cfg.source}")
@@ -92,7 +127,13 @@ def build_dataset(cfg: DataConfig, split: str) -> PairDataset:
             raise ConfigError(
                 f"data.source is {cfg.source} but {cfg.path} holds the {found} layout"
             )
-        return open_folder(cfg.path, found, cfg.vis_threshold, cfg.max_image_dim)
+        return open_folder(
+            cfg.path,
+            found,
+            cfg.vis_threshold,
+            cfg.max_image_dim,
+            pair_bounds(found, cfg),
+        )
     count = cfg.synthetic_pairs if split == "train" else cfg.synthetic_val_pairs
     if not 0 <= count < SEED_STRIDE:
         raise ConfigError(

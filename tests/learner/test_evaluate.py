@@ -16,11 +16,13 @@ import cv2
 import pytest
 
 from learner.evaluate import (
+    DataSpec,
     EvalConfig,
     add_arguments,
     config_from_args,
     detect_format,
     main,
+    open_dataset,
     parse_data,
     parse_methods,
     run,
@@ -124,10 +126,27 @@ def test_parse_data_and_layout(tmp_path):
     assert parse_data("outdoor:/x/y") == parse_data("outdoor:/x/y")
     assert parse_data("indoor:/x").kind == "indoor"
     assert parse_data("/x").kind == "" and parse_data("/x").path == "/x"
+    assert parse_data("/x").format is None
+    spec = parse_data("indoor:colmap:/a:b")
+    assert (spec.kind, spec.format, spec.path) == ("indoor", "colmap", "/a:b")
+    assert parse_data("nerf:/f") == DataSpec("", "/f", "nerf")
+    assert parse_data("synthetic:/f").path == "synthetic:/f"  # not a folder format
+    with pytest.raises(ValueError, match="empty path"):
+        parse_data("outdoor:colmap:")
     assert detect_format(REICHSTAG) == "yi"
     assert detect_format(TUM) == "pairs"
     with pytest.raises(ValueError, match=str(tmp_path)):
         detect_format(tmp_path)
+
+
+def test_open_dataset_takes_the_format_prefix():
+    room = SHARED / "data/train/room"
+    cfg = EvalConfig(data=(f"indoor:colmap:{room}",), max_image_dim=320)
+    ds = open_dataset(parse_data(cfg.data[0]), cfg)
+    assert ds.scene == "room" and len(ds) == 239
+    assert max(ds[0].image0.shape[:2]) == 320
+    with pytest.raises(ValueError, match="transforms.json: field file"):
+        open_dataset(parse_data(f"nerf:{room}"), cfg)
 
 
 def _args(*argv) -> argparse.Namespace:

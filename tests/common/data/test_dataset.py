@@ -22,6 +22,7 @@ from common.data import (
 SHARED = Path(__file__).resolve().parents[3].parent / "shared" / "data"
 REICHSTAG = SHARED / "reichstag" / "test"
 TUM = SHARED / "tum_fr3_office"
+SHARED_TRAIN = SHARED / "train"
 
 
 def test_detect_layout(tmp_path):
@@ -89,3 +90,30 @@ def test_config_errors():
         build_dataset(DataConfig(source="yi", path=str(TUM)), "train")
     with pytest.raises(ValueError, match="train, val"):
         build_dataset(DataConfig(), "test")
+
+
+def test_colmap_and_nerf_layouts(tmp_path):
+    import warnings
+
+    from common.data import ColmapDataset, NerfDataset
+
+    room = SHARED_TRAIN / "room"
+    fox = SHARED_TRAIN / "fox"
+    assert detect_layout(room) == "colmap" and detect_layout(fox) == "nerf"
+    assert detect_layout(room / "sparse" / "0") == "colmap"
+    ds = build_dataset(DataConfig(source="colmap", path=str(room)), "train")
+    assert isinstance(ds, ColmapDataset) and len(ds) == 239
+    # Config fields override the reader's defaults one by one.
+    cfg = DataConfig(source="colmap", path=str(room), max_angle=20.0)
+    assert ds.bounds.max_angle == 40.0
+    narrow = build_dataset(cfg, "train")
+    assert narrow.bounds.max_angle == 20.0 and narrow.bounds.min_overlap == 0.1
+    assert 0 < len(narrow) < len(ds)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = build_dataset(
+            DataConfig(source="colmap", path=str(room), val_path=str(fox)), "val"
+        )
+    assert isinstance(ds, NerfDataset) and ds.bounds.min_overlap == 0.3
+    with pytest.raises(ConfigError, match="holds the colmap layout"):
+        build_dataset(DataConfig(source="nerf", path=str(room)), "train")
