@@ -25,6 +25,7 @@ STAGES: list[str] = [
     "learner.plot",
     "learner.eval_homography",
     "learner.eval_sfm",
+    "learner.reconstruct",
 ]
 
 

@@ -54,10 +54,10 @@ from common.types import Pair
 TRANSFORMS_FILE = "transforms.json"
 DEFAULT_PAIRS = PairBounds(min_overlap=0.3, max_overlap=1.0, min_angle=5, max_angle=40)
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
-_INTRINSIC_KEYS = (
-    "fl_x", "fl_y", "camera_angle_x", "camera_angle_y", "cx", "cy", "w", "h",
-    "k1", "k2", "k3", "k4", "p1", "p2", "camera_model",
-)  # fmt: skip
+_INTRINSIC_KEYS = tuple(
+    "fl_x fl_y camera_angle_x camera_angle_y cx cy w h k1 k2 k3 k4 p1 p2 "
+    "camera_model".split()
+)
 
 
 def world_to_camera(transform_matrix) -> np.ndarray:
