@@ -4,6 +4,7 @@ reader, and SIFT + RANSAC against the ground truth."""
 from __future__ import annotations
 
 import itertools
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -109,21 +110,31 @@ def test_bad_record_costs_its_pairs_only(tmp_path):
     lines = (root / "sparse/0/cameras.txt").read_text().splitlines()
     lines[3] = lines[3].replace(" 49.0 ", " -49.0 ")  # camera 7: negative focal
     (root / "sparse/0/cameras.txt").write_text("\n".join(lines) + "\n")
-    (root / "images" / "im2.png").unlink()
     ds = ColmapDataset(root, PairBounds(0.0, 1.0, 0.0, 180.0))
     assert len(ds) == 3
+    assert ds[0].name == "im1-im2"  # cameras 1 and 1: fine
+    for k in (1, 2):  # im3 has camera 7
+        with pytest.raises(BadInputError) as e:
+            ds[k]
+        assert e.value.file == str(root / "sparse/0/cameras.txt")
+        assert e.value.line == 4 and "positive" in e.value.reason
+    (root / "images" / "im2.png").unlink()
     with pytest.raises(BadInputError) as e:
-        ds[0]  # im1-im2: missing image
+        ds[0]
     assert e.value.file == str(root / "images" / "im2.png") and e.value.field == "image"
-    with pytest.raises(BadInputError) as e:
-        ds[1]  # im1-im3: camera 7
-    assert e.value.file == str(root / "sparse/0/cameras.txt") and e.value.line == 4
-    assert "positive" in e.value.reason
     # A wrongly sized image is named with the camera it contradicts.
     cameras, images = tiny_scene()
     write_images(root / "images", {1: ("OPENCV", 32, 48, []), 7: cameras[7]}, images)
     with pytest.raises(BadInputError, match="32x48 but camera 1"):
         ds[0]
+
+
+def test_pickles_without_its_undistortion_maps(room):
+    first = room[0]
+    assert room.undistort._maps  # OPENCV distortion: maps were built
+    copy = pickle.loads(pickle.dumps(room))
+    assert not copy.undistort._maps
+    np.testing.assert_array_equal(copy[0].image0, first.image0)
 
 
 def test_bad_pose_is_reported_by_its_pairs(tmp_path):
