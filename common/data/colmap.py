@@ -28,31 +28,23 @@ missing, unreadable or wrongly sized image costs the pairs that use it (raised b
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from common.data.colmap_model import Image, Model, find_model, read_model
-from common.data.covisibility import axis_angles, point_overlap, select_pairs
+from common.data.covisibility import (
+    PairBounds,
+    axis_angles,
+    point_overlap,
+    select_pairs,
+)
 from common.data.errors import BadInputError
 from common.data.io import read_image, resize_images, validate_pose
 from common.data.undistort import Undistorter, pinhole_K
 from common.types import Pair
 
-
-@dataclass(frozen=True)
-class PairBounds:
-    """Closed intervals of the pair criteria (overlap as a fraction, angles in
-    degrees between the optical axes)."""
-
-    min_overlap: float = 0.1
-    max_overlap: float = 0.9
-    min_angle: float = 5.0
-    max_angle: float = 40.0
-
-
-DEFAULT_PAIRS = PairBounds()
+DEFAULT_PAIRS = PairBounds(min_overlap=0.1, max_overlap=0.9, min_angle=5, max_angle=40)
 
 
 def qvec_to_rotation(q: np.ndarray) -> np.ndarray:
@@ -119,14 +111,7 @@ class ColmapDataset:
         overlap = point_overlap([im.point3D_ids for im in self.images])
         self.overlap = overlap
         self.angles = axis_angles(self._rotations())
-        self.pairs = select_pairs(
-            overlap,
-            self.angles,
-            bounds.min_overlap,
-            bounds.max_overlap,
-            bounds.min_angle,
-            bounds.max_angle,
-        )
+        self.pairs = select_pairs(overlap, self.angles, bounds)
         self.undistort = Undistorter()
 
     def _find_images(self) -> Path:

@@ -9,7 +9,20 @@ when both lie in their closed intervals.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+
+
+@dataclass(frozen=True)
+class PairBounds:
+    """Closed intervals of the pair criteria (overlap as a fraction, angles in
+    degrees between the optical axes)."""
+
+    min_overlap: float = 0.1
+    max_overlap: float = 0.9
+    min_angle: float = 5.0
+    max_angle: float = 40.0
 
 
 def point_overlap(point_ids: list[np.ndarray]) -> np.ndarray:
@@ -40,22 +53,17 @@ def axis_angles(R_world_to_cam: np.ndarray) -> np.ndarray:
 
 
 def select_pairs(
-    overlap: np.ndarray,
-    angle: np.ndarray | None,
-    min_overlap: float,
-    max_overlap: float,
-    min_angle: float,
-    max_angle: float,
+    overlap: np.ndarray, angle: np.ndarray | None, bounds: PairBounds
 ) -> list[tuple[int, int]]:
     """Pairs ``(i, j)``, ``i < j``, with overlap and (when ``angle`` is given)
     viewing angle inside the closed bounds. A NaN angle (unknown pose) passes, so
     the pair's reader reports the bad pose instead of the pair vanishing."""
     n = len(overlap)
     i, j = np.triu_indices(n, k=1)
-    keep = (overlap[i, j] >= min_overlap) & (overlap[i, j] <= max_overlap)
+    keep = (overlap[i, j] >= bounds.min_overlap) & (overlap[i, j] <= bounds.max_overlap)
     if angle is not None:
         a = angle[i, j]
-        keep &= np.isnan(a) | ((a >= min_angle) & (a <= max_angle))
+        keep &= np.isnan(a) | ((a >= bounds.min_angle) & (a <= bounds.max_angle))
     return [(int(a), int(b)) for a, b in zip(i[keep], j[keep], strict=True)]
 
 

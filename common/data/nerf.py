@@ -37,8 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common.data.colmap import PairBounds, pair_stem
+from common.data.colmap import pair_stem
 from common.data.covisibility import (
+    PairBounds,
     axis_angles,
     optical_axes,
     scene_centre,
@@ -116,14 +117,7 @@ class NerfDataset:
             self.overlap = view_overlap(K, T, sizes, self.centre)
         else:
             self.centre, self.overlap = np.zeros(3), np.eye(len(self.frames))
-        self.pairs = select_pairs(
-            self.overlap,
-            self.angles,
-            bounds.min_overlap,
-            bounds.max_overlap,
-            bounds.min_angle,
-            bounds.max_angle,
-        )
+        self.pairs = select_pairs(self.overlap, self.angles, bounds)
         self.undistort = Undistorter()
 
     def _load(self) -> dict:

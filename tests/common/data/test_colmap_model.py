@@ -55,9 +55,7 @@ def test_hand_written_binary_equals_text(tmp_path):
     # And both equal what was written.
     assert text.cameras[7].model == "SIMPLE_RADIAL"
     np.testing.assert_array_equal(text.cameras[1].params, cameras[1][3])
-    np.testing.assert_array_equal(
-        text.images[3].point3D_ids, np.arange(10, 30)
-    )
+    np.testing.assert_array_equal(text.images[3].point3D_ids, np.arange(10, 30))
 
 
 def test_room_text_matches_pycolmap_and_its_binary(tmp_path):

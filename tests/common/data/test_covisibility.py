@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from common.data.covisibility import (
+    PairBounds,
     axis_angles,
     point_overlap,
     scene_centre,
@@ -38,11 +39,11 @@ def test_axis_angles_and_selection():
     overlap = np.array(
         [[1, 0.5, 0.2, 0.5], [0.5, 1, 0.95, 0.5], [0.2, 0.95, 1, 0.05], [0.5] * 4]
     )
-    pairs = select_pairs(overlap, ang, 0.1, 0.9, 5, 40)
+    pairs = select_pairs(overlap, ang, PairBounds(0.1, 0.9, 5, 40))
     # (0,1): ok; (0,2): 50 deg; (1,2): overlap 0.95; (2,3): overlap 0.05;
     # (0,3), (1,3): unknown angle passes, so the bad pose is reported, not lost.
     assert pairs == [(0, 1), (0, 3), (1, 3)]
-    assert select_pairs(overlap, None, 0.1, 1.0, 5, 40) == [
+    assert select_pairs(overlap, None, PairBounds(0.1, 1.0, 5, 40)) == [
         (0, 1),
         (0, 2),
         (0, 3),
