@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from common.data import ColmapDataset, PairsDataset, open_folder
-from common.geometry import rotation_angle_deg
 from learner.cli import main as cli
 from learner.reconstruct import ReconstructConfig, main
+from tests.learner.reconstruct_check import pose_errors
 
 FOUNTAIN = (
     Path(__file__).resolve().parents[3]
@@ -39,23 +39,13 @@ def fountain(tmp_path_factory) -> Path:
     return out
 
 
-def _direction_error_deg(t: np.ndarray, t_gt: np.ndarray) -> float:
-    c = t @ t_gt / (np.linalg.norm(t) * np.linalg.norm(t_gt))
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 def test_relative_poses_match_ground_truth(fountain):
     """Measured: median eR 0.15, et 0.28 degrees (max 0.29, 0.49) over 29 pairs."""
     rec = open_folder(fountain)  # what --data colmap:DATA opens
     assert isinstance(rec, ColmapDataset) and rec.model.binary
     assert len(rec.images) == 11
     gt = PairsDataset(FOUNTAIN)
-    eR, et = [], []
-    for k in range(len(gt)):
-        name0, name1, _, _, T_gt = gt.parse(k)
-        T = rec.relative_pose(name0, name1)
-        eR.append(rotation_angle_deg(T[:3, :3] @ T_gt[:3, :3].T))
-        et.append(_direction_error_deg(T[:3, 3], T_gt[:3, 3]))
+    eR, et = pose_errors(rec, gt)
     assert len(eR) == 29
     assert np.median(eR) < 1.0 and max(eR) < 3.0, eR
     assert np.median(et) < 2.0 and max(et) < 6.0, et
@@ -108,3 +98,28 @@ def test_cli_refuses_bad_input(tmp_path, capsys):
             ]
         )
     assert "folder not found" in capsys.readouterr().err
+
+
+class _Model:
+    def __init__(self, images: int, points: int) -> None:
+        self.images, self.points = images, points
+
+    def num_reg_images(self) -> int:
+        return self.images
+
+    def num_points3D(self) -> int:
+        return self.points
+
+
+def test_largest_model_becomes_sparse_0(tmp_path):
+    from learner.reconstruct import largest_first
+
+    for k in range(3):
+        (tmp_path / str(k)).mkdir()
+        (tmp_path / str(k) / "tag").write_text(str(k))
+    models = {0: _Model(5, 100), 1: _Model(9, 10), 2: _Model(9, 5)}
+    assert largest_first(tmp_path, models) == 1
+    tags = [(tmp_path / str(k) / "tag").read_text() for k in range(3)]
+    assert tags == ["1", "0", "2"]
+    assert largest_first(tmp_path, {0: _Model(9, 1)}) == 0
+    assert largest_first(tmp_path, {}) is None
