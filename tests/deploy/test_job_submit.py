@@ -51,6 +51,8 @@ class Head:
         env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_AUTH")}
         env.pop("RAY_ADDRESS", None)
         env.update(
+            # submit.sh calls `ray` by name: this interpreter's.
+            PATH=f"{Path(RAY).parent}{os.pathsep}{env.get('PATH', '')}",
             RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0",
             WANDB_MODE="disabled",
             HOME=str(self.home),
@@ -162,25 +164,25 @@ ARGS = [
 ]
 
 
+def _until_agent(cmd: list[str], env: dict) -> subprocess.CompletedProcess:
+    """Run a job submission, again while the head says its job agent is not up
+    (a fresh head answers before it; a loaded 2-core machine has taken over two
+    minutes)."""
+    deadline = time.time() + 300
+    while True:
+        out = subprocess.run(
+            cmd, env=env, capture_output=True, text=True, timeout=600, cwd=ROOT
+        )
+        if "No available agent" not in out.stderr or time.time() > deadline:
+            return out
+        time.sleep(3)
+
+
 def _submit(head: Head, args: list[str], wait: bool = True) -> str:
     """``deploy/submit.sh ARGS`` from a shell that holds the W&B key too."""
     env = head.env(RAY_ADDRESS=head.address, WANDB_API_KEY=head.wandb_key)
     flags = [] if wait else ["--no-wait"]
-    # A loaded 2-core machine has taken over two minutes to start the job agent.
-    deadline = time.time() + 300
-    while True:
-        out = subprocess.run(
-            ["bash", str(SUBMIT), *flags, *args],
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=600,
-            cwd=ROOT,
-        )
-        # A fresh head answers before its job agent is up; Ray says to retry.
-        if "No available agent" not in out.stderr or time.time() > deadline:
-            break
-        time.sleep(3)
+    out = _until_agent(["bash", str(SUBMIT), *flags, *args], env)
     assert out.returncode == 0, out.stdout + out.stderr
     for line in (out.stdout + out.stderr).splitlines():
         if "submitted successfully" in line and "'" in line:
@@ -285,8 +287,9 @@ def test_job_driver_reads_the_key_from_its_node_and_clients_need_the_token(head)
         "import hashlib, os, sys; k = os.environ.get('WANDB_API_KEY', ''); "
         f"sys.exit(hashlib.sha256(k.encode()).hexdigest() != '{digest}')"
     )
-    out = head.ray(
-        "job", "submit", "--address", head.address, "--", "python", "-c", check
+    out = _until_agent(
+        [RAY, "job", "submit", "--address", head.address, "--", "python", "-c", check],
+        head.env(),
     )
     assert out.returncode == 0, out.stdout + out.stderr
     assert "succeeded" in (out.stdout + out.stderr).lower()
