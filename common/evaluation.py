@@ -26,7 +26,10 @@ from common.metrics import estimate_error, gt_inlier_mask
 from common.models.base import FeatureNet
 from common.types import EstimateResult, Pair
 
-FEATURE_NAMES = ("superpoint", "disk", "rootsift")
+FEATURE_NAMES = ("xfeat", "superpoint", "disk", "rootsift")
+#: Detection procedures of a network: ``paper`` (DESIGN.md §2's test procedure, any
+#: backbone) or ``native`` (XFeat's own, :mod:`common.xfeat_native`).
+DETECTIONS = ("paper", "native")
 #: NG-RANSAC hypotheses at test time (16 during training).
 TEST_HYPOTHESES = 1000
 
@@ -136,6 +139,17 @@ class NetworkMethod(FeatureMethod):
         )
 
 
+class NativeXFeatMethod(NetworkMethod):
+    """XFeat under its own detection (:func:`common.xfeat_native.detect_native`:
+    threshold 0.05, 5x5 NMS, score = key-point probability x reliability, top-k)
+    with the same MNN matching; ``nms_radius`` and ``border`` do not apply."""
+
+    def detect(self, image: np.ndarray) -> detection.Detections:
+        from common.xfeat_native import detect_native
+
+        return detect_native(self.model, image, self.max_keypoints)
+
+
 def _sync(t: torch.Tensor) -> None:
     # CUDA runs asynchronously: without a sync the detection time would be charged
     # to matching.
@@ -150,13 +164,24 @@ def build_method(
     device: str | torch.device = "cpu",
     max_keypoints: int | None = detection.MAX_KEYPOINTS,
     nms_radius: int = detection.NMS_RADIUS,
+    detection_name: str = "paper",
 ) -> FeatureMethod:
-    """A method by name: ``rootsift`` (no weights), ``superpoint`` or ``disk``
-    (weights loaded by :func:`common.models.registry.build_backbone`; ``source``
-    on the result says from where)."""
+    """A method by name: ``rootsift`` (no weights), ``xfeat``, ``superpoint`` or
+    ``disk`` (weights loaded by :func:`common.models.registry.build_backbone`;
+    ``source`` on the result says from where). ``detection_name``: ``paper`` (the
+    test procedure) or ``native`` (XFeat's own detection; xfeat only)."""
     if features not in FEATURE_NAMES:
         raise ValueError(
             f"unknown features {features!r}; choices: {', '.join(FEATURE_NAMES)}"
+        )
+    if detection_name not in DETECTIONS:
+        raise ValueError(
+            f"unknown detection {detection_name!r}; choices: {', '.join(DETECTIONS)}"
+        )
+    if detection_name == "native" and features != "xfeat":
+        raise ValueError(
+            f"detection 'native' is XFeat's own procedure; {features} has only "
+            "'paper'"
         )
     if features == "rootsift":
         if weights is not None:
@@ -167,7 +192,8 @@ def build_method(
 
     model, source = build_backbone(ModelConfig(backbone=features, weights=weights))
     model = model.to(device).eval()
-    method = NetworkMethod(model, label or features, max_keypoints, nms_radius)
+    cls = NativeXFeatMethod if detection_name == "native" else NetworkMethod
+    method = cls(model, label or features, max_keypoints, nms_radius)
     method.source = source
     return method
 

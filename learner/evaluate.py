@@ -37,6 +37,7 @@ import torch
 from common.config import EstimatorConfig, field_docs, from_namespace
 from common.estimators import estimator_names
 from common.evaluation import (
+    DETECTIONS,
     FEATURE_NAMES,
     FeatureMethod,
     build_method,
@@ -74,7 +75,8 @@ class EvalConfig:
     vis_threshold: float = 0.05
     """Yi layout only: keep pairs whose covisibility exceeds this."""
     features: tuple[str, ...] = ()
-    """Methods, each ``NAME[:WEIGHTS]`` with NAME superpoint, disk or rootsift."""
+    """Methods, each ``NAME[:WEIGHTS]`` with NAME xfeat, superpoint, disk or
+    rootsift."""
     weights: str | None = None
     """Weights of the single --features method given without inline weights."""
     estimator: str = "opencv-ransac"
@@ -89,6 +91,10 @@ class EvalConfig:
     """results.json path; the table (.md) and the plot (.png) go beside it."""
     max_keypoints: int = 2000
     """Key points kept per image (strongest first; SIFT features for rootsift)."""
+    detection: str = "paper"
+    """Detection of the networks: ``paper`` (threshold 0.00015, NMS 4, border 4,
+    top-k) or ``native`` (XFeat's own: threshold 0.05, 5x5 NMS, score = key-point
+    probability x reliability, top-k; xfeat methods only)."""
     nms_radius: int = 4
     """Non-maximum suppression radius of the test procedure, pixels."""
     seed: int = 0
@@ -217,7 +223,18 @@ def check_config(cfg: EvalConfig) -> None:
         raise ValueError("--estimator ngransac needs --ngransac-weights PATH")
     if cfg.workers < 0:
         raise ValueError("--workers: 0 (in-process) or the number of Ray actors")
-    parse_methods(cfg.features, cfg.weights)
+    methods = parse_methods(cfg.features, cfg.weights)
+    if cfg.detection not in DETECTIONS:
+        raise ValueError(
+            f"--detection {cfg.detection!r}: choices {', '.join(DETECTIONS)}"
+        )
+    if cfg.detection == "native":
+        others = [m.features for m in methods if m.features in ("superpoint", "disk")]
+        if others:
+            raise ValueError(
+                f"--detection native is XFeat's own detection; --features "
+                f"{others[0]} has only the paper's (use --detection paper)"
+            )
     for text in cfg.data:
         parse_data(text)
 
@@ -240,6 +257,7 @@ class PairEvaluator:
                 device,
                 cfg.max_keypoints,
                 cfg.nms_radius,
+                cfg.detection if s.features == "xfeat" else "paper",
             )
             if m.source and not quiet:
                 print(f"{s.label}: {m.source}", file=sys.stderr)
@@ -395,6 +413,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--output", default="results.json", help=docs["output"])
     a("--max-keypoints", type=int, default=2000, help=docs["max_keypoints"])
     a("--nms-radius", type=int, default=4, help=docs["nms_radius"])
+    a("--detection", choices=DETECTIONS, default="paper", help=docs["detection"])
     a("--seed", type=int, default=0, help=docs["seed"])
     a("--device", default="auto", help=docs["device"])
     a("--workers", type=int, default=0, help=docs["workers"])

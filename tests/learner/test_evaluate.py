@@ -148,11 +148,18 @@ def test_cli_arguments_and_validation():
     assert cfg.features == ("rootsift", f"disk:{DISK}")
     assert cfg.max_image_dim == 320 and cfg.max_pairs == 2 and cfg.workers == 0
     assert cfg.estimator == "opencv-ransac" and cfg.vis_threshold == 0.05
+    assert cfg.detection == "paper"
+    native = config_from_args(
+        _args("--data", str(TUM), "--features", "xfeat", "--features", "rootsift",
+              "--detection", "native")
+    )  # fmt: skip
+    assert native.detection == "native"
     bad = [
         (("--features", "rootsift", "--workers", "-1"), "Ray actors"),
         (("--features", "rootsift", "--estimator", "ngransac"), "ngransac-weights"),
         (("--features", "rootsift", "--estimator", "magsac"), "choices"),
         (("--features", "disk", "--features", "rootsift", "--weights", "w"), "single"),
+        (("--features", "disk", "--detection", "native"), "XFeat's own detection"),
     ]
     for extra, message in bad:
         with pytest.raises(ValueError, match=message):
