@@ -200,6 +200,7 @@ def markdown(report: dict) -> str:
             "s/pair",
             "black box ms/run",
             "learner s",
+            "learner share",
             "forward / sampling / wait / backward s",
             "bound s",
             "step/bound",
@@ -215,6 +216,7 @@ def markdown(report: dict) -> str:
                 _f(r["per_pair_s"], 2),
                 _f(r["blackbox_run_ms"]),
                 _f(r["learner_s"], 2),
+                f"{r['learner_share']:.0%}",
                 " / ".join(
                     _f(r["split_s"][k], 2)
                     for k in ("forward", "sampling", "wait", "backward")
@@ -229,15 +231,22 @@ def markdown(report: dict) -> str:
     )
     ref = report["reference"]
     stages = ", ".join(f"{k} {v:.2f}" for k, v in ref["stages_s"].items())
+    backbone = report["step"][0].get("backbone", "superpoint")
+    weights_note = (
+        "Random SuperPoint weights: the sampled matches are nearly all outliers, "
+        "so RANSAC runs its 1000 iterations (its slowest case)."
+        if backbone == "superpoint"
+        else f"Backbone {backbone} as rfp train builds it (model.weights or the "
+        "packaged weights)."
+    )
     out += [
         "",
         "Bound: 9 B t_bb / actors + t_learner, with the black-box time per run "
         "t_bb and the learner's time (data, forward, sampling, backward, Adam) of "
         "the in-process step of the same B (each part measured alone); "
         "'parts as run' takes both from the step itself (slowed where the actors "
-        "and the learner share cores). "
-        "Random SuperPoint weights: the sampled matches are nearly all outliers, "
-        "so RANSAC runs its 1000 iterations (its slowest case).",
+        "and the learner share cores). Learner share: the learner's own time "
+        "over the step; the rest is waiting for the black box. " + weights_note,
         "",
         "## 5. Paper's sequential loop (same machine, same run)",
         "",
@@ -266,6 +275,8 @@ def headline(report: dict, counts: list[int], paper_step_s) -> dict:
         "ratio_vs_reference_loop": ref / ours_1["step_s"],
         "ratio_vs_reference_loop_per_pair": ref / ours_b["per_pair_s"],
         "step_over_bound": ours_b["step_over_bound"],
+        "step_backbone": ours_b.get("backbone"),
+        "learner_share": ours_b["learner_share"],
         # train.max_staleness = 1: the actors get the next step while the learner
         # works, so a step can go below the sequential bound, towards its floor.
         "ratio_vs_reference_loop_pipelined": ref / piped_1["step_s"]

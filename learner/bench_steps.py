@@ -125,6 +125,7 @@ def measure_steps(
     mode = "in-process" if in_process else "distributed"
     return {
         "mode": mode + (", pipelined" if pipeline is not None else ""),
+        "backbone": config.model.backbone,
         "batch_size": B,
         "actors": actors,
         "step_s": med["step"],
@@ -132,6 +133,9 @@ def measure_steps(
         "per_pair_s": med["step"] / B,
         "blackbox_run_ms": med["bb"] * 1e3,
         "learner_s": med["learner"],
+        # What the issue asks of the default step: is it black-box bound? The
+        # learner's own share of the step; the rest is waiting for the actors.
+        "learner_share": med["learner"] / med["step"],
         "split_s": {k: med[k] for k in split},
         "bound_own_s": bound_own,
         "step_over_bound_own": med["step"] / bound_own,

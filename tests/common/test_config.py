@@ -72,3 +72,7 @@ def test_presets_load_and_round_trip(tmp_path):
     assert paper.sampling.keypoint_samples * paper.sampling.match_samples == 9
     assert paper.train.iterations == 150000
     assert paper.model.backbone == "superpoint"
+    # A fresh install fine-tunes pretrained XFeat (issue 14), in code and presets.
+    assert Config().model.backbone == "xfeat"
+    for name in ("default", "local"):
+        assert load_config(preset_path(name)).model.backbone == "xfeat"

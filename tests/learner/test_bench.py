@@ -29,6 +29,7 @@ TINY = [
     "--resolutions=64x96",
     "--learner-repeats=1",
     "--step-image-size=64x96",
+    "--step-backbone=superpoint",
     "--step-batch=2",
     "--step-repeats=1",
     "--num-keypoints=150",
@@ -149,6 +150,8 @@ def test_steps_sit_near_their_bound(report):
         )
         assert r["bound_s"] == pytest.approx(expected)
         assert r["per_pair_s"] == pytest.approx(r["step_s"] / B)
+        assert r["backbone"] == "superpoint"
+        assert r["learner_share"] == pytest.approx(r["learner_s"] / r["step_s"])
         # Micro-batches (and the pipeline) overlap the learner with the actors, so
         # a step can beat the no-overlap bound, but never its floor: the learner's
         # own time, or all runs spread over the actors.
@@ -161,6 +164,7 @@ def test_steps_sit_near_their_bound(report):
             # Everything in sequence: the step is its parts.
             assert r["step_over_bound"] == pytest.approx(1.0, abs=0.1)
     assert data["step_over_bound"] == rows[("distributed", 2)]["step_over_bound"]
+    assert data["learner_share"] == rows[("distributed", 2)]["learner_share"]
 
 
 def test_reference_ratio_is_the_quotient_of_the_step_times(report):
@@ -193,6 +197,9 @@ def test_actor_counts_go_in_powers_of_two_up_to_the_cpus():
 def test_quick_mode_fills_its_preset_and_keeps_explicit_values():
     quick = resolve(BenchConfig(quick=True))
     assert quick.resolutions == ("240x320", "480x640")
+    # The default training step is rfp train's: pretrained XFeat.
+    assert quick.backbones == ("superpoint", "xfeat")
+    assert quick.step_backbone == "xfeat" and quick.step_weights is None
     assert quick.step_batch == 2
     full = resolve(BenchConfig(learner_repeats=1))
     assert "768x1024" in full.resolutions and full.learner_repeats == 1

@@ -58,7 +58,7 @@ def config(**train) -> Config:
     return with_overrides(
         Config(),
         data=dict(image_height=96, image_width=128, synthetic_pairs=2),
-        model=dict(weights=str(DISK)),
+        model=dict(backbone="disk", weights=str(DISK)),
         sampling=dict(num_keypoints=200),
         estimator=dict(
             name="ngransac", hypotheses=HYPOTHESES, ngransac_weights=str(PUBLIC_NET)
@@ -279,6 +279,7 @@ def test_rfp_train_with_ngransac_end_to_end(tmp_path):
         "estimator.name=ngransac",
         f"estimator.ngransac_weights={PUBLIC_NET}",
         f"estimator.hypotheses={HYPOTHESES}",
+        "model.backbone=disk",
         f"model.weights={DISK}",
         "data.image_height=96",
         "data.image_width=128",

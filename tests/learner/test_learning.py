@@ -38,6 +38,7 @@ BETA_DAMAGED = 3.0
 STEPS = 60
 EVAL_SEED = 1234
 OVERRIDES = [
+    "model.backbone=disk",
     f"model.weights={DISK_WEIGHTS}",
     "data.image_height=128",
     "data.image_width=160",
