@@ -67,7 +67,8 @@ class HomographyEvalConfig:
     hpatches: str | None = None
     """HPatches root (or one sequence folder): 1.ppm..6.ppm and H_1_2..H_1_6."""
     features: tuple[str, ...] = ()
-    """Methods, each ``NAME[:WEIGHTS]`` with NAME superpoint, disk or rootsift."""
+    """Methods, each ``NAME[:WEIGHTS]`` with NAME xfeat, superpoint, disk or
+    rootsift."""
     weights: str | None = None
     """Weights of the single --features method given without inline weights."""
     output: str = "homography.json"

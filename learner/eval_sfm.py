@@ -56,7 +56,8 @@ class SfmEvalConfig:
     images: str | None = None
     """Folder of images, or a Yi et al. scene folder (images.txt + calibration.txt)."""
     features: tuple[str, ...] = ()
-    """Methods, each ``NAME[:WEIGHTS]`` with NAME superpoint, disk or rootsift."""
+    """Methods, each ``NAME[:WEIGHTS]`` with NAME xfeat, superpoint, disk or
+    rootsift."""
     weights: str | None = None
     """Weights of the single --features method given without inline weights."""
     output: str = "sfm.json"
