@@ -46,7 +46,8 @@ def test_blocker_really_blocks():
 
 
 def test_model_files_import_torch_only():
-    """Model files: torch (and kornia for DISK), no cv2, Ray, wandb or downloads."""
+    """Model files: torch (and kornia for DISK), no cv2, Ray, wandb or downloads;
+    packaged weights are found by path, their packages never imported."""
     for path in (ROOT / "common" / "models").glob("*.py"):
         text = path.read_text()
         for banned in (
@@ -57,5 +58,9 @@ def test_model_files_import_torch_only():
             "requests",
             "load_state_dict_from_url",
             "hub.",
+            "import scm_",
+            "from scm_",
         ):
             assert banned not in text, f"{path.name} contains {banned!r}"
+    xfeat = (ROOT / "common" / "models" / "xfeat.py").read_text()
+    assert "import kornia" not in xfeat  # XFeat: torch alone
