@@ -37,6 +37,7 @@ import torch
 from common.config import EstimatorConfig, field_docs, from_namespace
 from common.estimators import estimator_names
 from common.evaluation import (
+    DETECTIONS,
     FEATURE_NAMES,
     FeatureMethod,
     build_method,
@@ -56,7 +57,7 @@ from learner.eval_report import (
     write_report,
 )
 
-FORMATS = ("yi", "pairs", "synthetic")
+FORMATS = ("yi", "pairs", "colmap", "nerf", "synthetic")
 
 
 COMMAND = "eval"
@@ -66,15 +67,18 @@ HELP = "evaluate feature networks for relative pose with the paper's protocol"
 @dataclass(frozen=True)
 class EvalConfig:
     data: tuple[str, ...] = ()
-    """Data folders, each ``[outdoor:|indoor:]PATH`` (``synthetic`` as PATH with
-    --format synthetic); untagged folders count in the "all" mean only."""
+    """Data folders, each ``[outdoor:|indoor:][FORMAT:]PATH`` with FORMAT yi, pairs,
+    colmap or nerf (``synthetic`` as PATH with --format synthetic); untagged
+    folders count in the "all" mean only."""
     format: str | None = None
-    """Layout of every folder: yi, pairs or synthetic; None detects it from the
-    files (images.txt + calibration.txt: yi; pairs_with_gt.txt: pairs)."""
+    """Layout of every folder without a FORMAT: prefix: yi, pairs, colmap, nerf or
+    synthetic; None detects it from the files (images.txt + calibration.txt: yi;
+    pairs_with_gt.txt: pairs; transforms.json: nerf; a COLMAP model: colmap)."""
     vis_threshold: float = 0.05
     """Yi layout only: keep pairs whose covisibility exceeds this."""
     features: tuple[str, ...] = ()
-    """Methods, each ``NAME[:WEIGHTS]`` with NAME superpoint, disk or rootsift."""
+    """Methods, each ``NAME[:WEIGHTS]`` with NAME xfeat, superpoint, disk or
+    rootsift."""
     weights: str | None = None
     """Weights of the single --features method given without inline weights."""
     estimator: str = "opencv-ransac"
@@ -89,6 +93,10 @@ class EvalConfig:
     """results.json path; the table (.md) and the plot (.png) go beside it."""
     max_keypoints: int = 2000
     """Key points kept per image (strongest first; SIFT features for rootsift)."""
+    detection: str = "paper"
+    """Detection of the networks: ``paper`` (threshold 0.00015, NMS 4, border 4,
+    top-k) or ``native`` (XFeat's own: threshold 0.05, 5x5 NMS, score = key-point
+    probability x reliability, top-k; xfeat methods only)."""
     nms_radius: int = 4
     """Non-maximum suppression radius of the test procedure, pixels."""
     seed: int = 0
@@ -110,6 +118,7 @@ class EvalConfig:
 class DataSpec:
     kind: str  # outdoor, indoor or "" (untagged)
     path: str
+    format: str | None = None  # a FORMAT: prefix, else None
 
 
 @dataclass(frozen=True)
@@ -120,13 +129,17 @@ class MethodSpec:
 
 
 def parse_data(text: str) -> DataSpec:
-    """``outdoor:PATH``, ``indoor:PATH`` or ``PATH``."""
-    head, sep, tail = text.partition(":")
+    """``[outdoor:|indoor:][FORMAT:]PATH``, e.g. ``indoor:colmap:scenes/room``."""
+    kind, fmt, rest = "", None, text
+    head, sep, tail = rest.partition(":")
     if sep and head in KINDS:
-        if not tail:
-            raise ValueError(f"--data {text!r}: empty path after {head}:")
-        return DataSpec(head, tail)
-    return DataSpec("", text)
+        kind, rest = head, tail
+        head, sep, tail = rest.partition(":")
+    if sep and head in FORMATS and head != "synthetic":
+        fmt, rest = head, tail
+    if not rest:
+        raise ValueError(f"--data {text!r}: empty path")
+    return DataSpec(kind, rest, fmt)
 
 
 def parse_methods(specs: tuple[str, ...], weights: str | None) -> list[MethodSpec]:
@@ -182,7 +195,7 @@ def open_dataset(spec: DataSpec, cfg: EvalConfig):
     """The dataset of one ``--data`` entry (indexable, with ``scene``)."""
     from common.data import SyntheticDataset, open_folder
 
-    fmt = cfg.format
+    fmt = spec.format or cfg.format
     if fmt is None and spec.path == "synthetic":
         fmt = "synthetic"
     if fmt == "synthetic":
@@ -217,7 +230,18 @@ def check_config(cfg: EvalConfig) -> None:
         raise ValueError("--estimator ngransac needs --ngransac-weights PATH")
     if cfg.workers < 0:
         raise ValueError("--workers: 0 (in-process) or the number of Ray actors")
-    parse_methods(cfg.features, cfg.weights)
+    methods = parse_methods(cfg.features, cfg.weights)
+    if cfg.detection not in DETECTIONS:
+        raise ValueError(
+            f"--detection {cfg.detection!r}: choices {', '.join(DETECTIONS)}"
+        )
+    if cfg.detection == "native":
+        others = [m.features for m in methods if m.features in ("superpoint", "disk")]
+        if others:
+            raise ValueError(
+                f"--detection native is XFeat's own detection; --features "
+                f"{others[0]} has only the paper's (use --detection paper)"
+            )
     for text in cfg.data:
         parse_data(text)
 
@@ -240,6 +264,7 @@ class PairEvaluator:
                 device,
                 cfg.max_keypoints,
                 cfg.nms_radius,
+                cfg.detection if s.features == "xfeat" else "paper",
             )
             if m.source and not quiet:
                 print(f"{s.label}: {m.source}", file=sys.stderr)
@@ -375,6 +400,8 @@ single method (--features disk --weights PATH).
 data: repeat --data, each tagged outdoor: or indoor: for the per-kind means, e.g.
   --data outdoor:../shared/data/reichstag/test
   --data indoor:../shared/data/tum_fr3_office
+and optionally given a layout (else detected from the files):
+  --data indoor:colmap:../shared/data/train/room --data nerf:../shared/data/train/fox
 """
 
 
@@ -384,7 +411,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = _HELP_EPILOG
     a = parser.add_argument
-    a("--data", action="append", default=[], metavar="[KIND:]PATH", help=docs["data"])
+    a(
+        "--data",
+        action="append",
+        default=[],
+        metavar="[KIND:][FORMAT:]PATH",
+        help=docs["data"],
+    )
     a("--format", choices=FORMATS, help=docs["format"])
     a("--vis-threshold", type=float, default=0.05, help=docs["vis_threshold"])
     add_feature_arguments(a, docs)
@@ -395,6 +428,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--output", default="results.json", help=docs["output"])
     a("--max-keypoints", type=int, default=2000, help=docs["max_keypoints"])
     a("--nms-radius", type=int, default=4, help=docs["nms_radius"])
+    a("--detection", choices=DETECTIONS, default="paper", help=docs["detection"])
     a("--seed", type=int, default=0, help=docs["seed"])
     a("--device", default="auto", help=docs["device"])
     a("--workers", type=int, default=0, help=docs["workers"])
