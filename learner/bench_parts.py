@@ -214,7 +214,7 @@ def learner_pair_cost(
             desc.append(d.view(nX, N, -1))
     with timer("mnn"):
         mnns = [
-            sampling.mutual_nearest_neighbours(desc[0][x], desc[1][x])
+            sampling.mutual_nearest_neighbours(desc[0][x], desc[1][x], kpts[1][x])
             for x in range(nX)
         ]
     logp_matches = []

@@ -58,11 +58,14 @@ def test_pose_and_K_agree_with_pycolmap(room):
     T[:3] = (b.cam_from_world() * a.cam_from_world().inverse()).matrix()
     np.testing.assert_allclose(pair.T_0to1, T, atol=1e-9)
     fx, fy, cx, cy = rec.cameras[1].params[:4]
-    s = 1024 / 1920  # resized by common.data.io.resize_pair
+    sx, sy = 1024 / 1920, 576 / 1080  # resized by common.data.io.resize_pair
+    # Pixel centres at integers: x' = s (x + 0.5) - 0.5, and COLMAP's centres are
+    # at +0.5, so c' = s (c_colmap - 0.5 + 0.5) - 0.5 = s c_colmap - 0.5.
+    A = np.array([[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2], [0, 0, 1]])
     np.testing.assert_allclose(
-        pair.K0,
-        np.diag([s, 576 / 1080, 1]) @ [[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]],
+        pair.K0, A @ [[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]]
     )
+    np.testing.assert_allclose(pair.K0[:2, 2], [sx * cx - 0.5, sy * cy - 0.5])
     assert pair.image0.shape == (576, 1024, 3) and pair.scene == "room"
 
 
