@@ -29,7 +29,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def _config() -> Config:
     return with_overrides(
         Config(),
-        model=dict(weights=str(WEIGHTS / "disk_depth.pth")),
+        model=dict(backbone="disk", weights=str(WEIGHTS / "disk_depth.pth")),
         data=dict(image_height=96, image_width=128, synthetic_val_pairs=3),
         estimator=dict(name="ngransac"),
         train=dict(device="cpu", workers=0, seed=0),
