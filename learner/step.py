@@ -140,6 +140,8 @@ def train_step(
     and, while its own runs are in flight, prefetches the next step's.
     """
     tc = config.train
+    stats = getattr(blackbox, "stats", None)
+    busy_before = list(getattr(stats, "busy_total_s", None) or [])
     t0 = time.perf_counter()
     learner.zero_grad()
     data, forward, sampling_time = 0.0, 0.0, 0.0
@@ -201,12 +203,13 @@ def train_step(
             "system/learner_peak_rss_mb": peak_rss_mb(),
         }
     )
-    stats = getattr(blackbox, "stats", None)
     if stats is not None:
         metrics["rollout/actor_restarts"] = float(stats.restarts)
         metrics["rollout/resubmitted_runs"] = float(stats.resubmitted)
-        if stats.busy_s and wait > 0:
-            # Busy time of each actor over the step's wall time since dispatch.
+        busy = np.subtract(stats.busy_total_s, busy_before or 0.0)
+        if busy.size and wait > 0:
+            # Busy time of each actor in all of the step's gathers (one per
+            # micro-batch), over the step's wall time since dispatch.
             span = t4 - t1
-            metrics["rollout/actor_utilisation"] = float(np.mean(stats.busy_s) / span)
+            metrics["rollout/actor_utilisation"] = float(np.mean(busy) / span)
     return metrics

@@ -284,7 +284,11 @@ class PoolStats:
     calls: int = 0
     restarts: int = 0
     resubmitted: int = 0
+    #: Busy seconds of each actor in the last :meth:`RolloutPool.gather`.
     busy_s: list[float] = field(default_factory=list)
+    #: Busy seconds of each actor over every gather so far (a training step has
+    #: one gather per micro-batch: its utilisation is the difference).
+    busy_total_s: list[float] = field(default_factory=list)
 
 
 class RolloutPool:
@@ -356,6 +360,8 @@ class RolloutPool:
             busy[i] += dt
             out[a:b] = results
         self.stats.busy_s = busy
+        total = self.stats.busy_total_s or [0.0] * len(busy)
+        self.stats.busy_total_s = [t + b for t, b in zip(total, busy, strict=True)]
         assert all(r is not None for r in out)
         return out  # type: ignore[return-value]
 

@@ -51,6 +51,26 @@ def test_pool_matches_in_process_results_in_order(ray_local):
         assert r.loss == pytest.approx(e.loss, abs=1e-9)
 
 
+def test_busy_time_adds_up_over_the_gathers_of_a_step(ray_local):
+    """A step gathers once per micro-batch: its busy time is all of them, as each
+    actor counts its own (utilisation read from the last gather alone was half
+    the truth with two micro-batches)."""
+    pool = RolloutPool(EstimatorConfig(name="opencv-ransac"), 2)
+    try:
+        before = [i["busy_s"] for i in pool.info()]
+        assert before == [0.0, 0.0]
+        per_gather = []
+        for chunk in (_tasks(4), _tasks(6)):
+            pool.run(chunk)
+            per_gather.append(pool.stats.busy_s)
+        own = [i["busy_s"] for i in pool.info()]
+    finally:
+        pool.close()
+    assert pool.stats.busy_total_s == pytest.approx(own, rel=1e-9)
+    assert pool.stats.busy_total_s == pytest.approx(np.sum(per_gather, axis=0))
+    assert pool.stats.busy_total_s[0] > max(per_gather[0][0], per_gather[1][0])
+
+
 def test_actor_killed_mid_step_loses_no_runs(ray_local):
     """Kill one actor while its chunk is running: Ray restarts it and re-runs the
     call; the step gets every run, the restart is counted, the next step works."""
