@@ -3,12 +3,25 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
 
 os.environ.setdefault("WANDB_MODE", "disabled")
 os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+
+#: Caches and settings that wandb and matplotlib would put into the home directory
+#: go to a folder of this session (inherited by Ray's and the tests' subprocesses).
+_SESSION_DIR = Path(tempfile.mkdtemp(prefix="rfp-tests-"))
+for _var, _sub in (
+    ("MPLCONFIGDIR", "matplotlib"),
+    ("WANDB_CONFIG_DIR", "wandb-config"),
+    ("WANDB_CACHE_DIR", "wandb-cache"),
+    ("WANDB_DATA_DIR", "wandb-data"),
+):
+    os.environ[_var] = str(_SESSION_DIR / _sub)
 
 SHARED = Path(__file__).resolve().parent.parent.parent / "shared"
 DISK_WEIGHTS = SHARED / "weights" / "disk_depth.pth"
@@ -40,15 +53,29 @@ def one_torch_thread():
     torch.set_num_threads(before)
 
 
-#: Ray's default token file: a local instance or test writing there would make the
-#: suite's result depend on what the user's home directory holds.
-HOME_TOKEN = Path.home() / ".ray" / "auth_token"
-_HOME_TOKEN_BEFORE = HOME_TOKEN.exists()
+#: What the tests could write into the home directory: Ray's default token file,
+#: wandb's and matplotlib's caches and settings. Any of them appearing fails the
+#: session, since a result must not depend on what the user's home holds.
+HOME_PATHS = [
+    Path.home() / p
+    for p in (
+        ".ray/auth_token",
+        ".cache/wandb",
+        ".config/wandb",
+        ".local/share/wandb",
+        ".cache/matplotlib",
+        ".config/matplotlib",
+        ".netrc",
+    )
+]
+_HOME_BEFORE = {p for p in HOME_PATHS if p.exists()}
 
 
 def pytest_sessionfinish(session, exitstatus):
-    if HOME_TOKEN.exists() and not _HOME_TOKEN_BEFORE:
+    shutil.rmtree(_SESSION_DIR, ignore_errors=True)
+    written = [p for p in HOME_PATHS if p.exists() and p not in _HOME_BEFORE]
+    if written:
         session.config.get_terminal_writer().line(
-            f"FAILED: the tests wrote a Ray token into {HOME_TOKEN}", red=True
+            f"FAILED: the tests wrote into the home directory: {written}", red=True
         )
         session.exitstatus = 1
