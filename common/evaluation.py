@@ -19,12 +19,15 @@ import numpy as np
 import torch
 
 from common import detection, rootsift
-from common.config import EstimatorConfig
+from common.config import EstimatorConfig, ModelConfig
 from common.estimators import get_estimator
 from common.geometry import normalize_points
 from common.metrics import estimate_error, gt_inlier_mask
 from common.models.base import FeatureNet
+from common.models.ngransac import ngransac_inputs
+from common.models.registry import build_backbone
 from common.types import EstimateResult, Pair
+from common.xfeat_native import detect_native
 
 FEATURE_NAMES = ("xfeat", "superpoint", "disk", "rootsift")
 #: Detection procedures of a network: ``paper`` (DESIGN.md §2's test procedure, any
@@ -145,8 +148,6 @@ class NativeXFeatMethod(NetworkMethod):
     with the same MNN matching; ``nms_radius`` and ``border`` do not apply."""
 
     def detect(self, image: np.ndarray) -> detection.Detections:
-        from common.xfeat_native import detect_native
-
         return detect_native(self.model, image, self.max_keypoints)
 
 
@@ -187,9 +188,6 @@ def build_method(
         if weights is not None:
             raise ValueError("rootsift takes no weights")
         return RootSiftMethod(label or "rootsift", max_features=max_keypoints or 2000)
-    from common.config import ModelConfig
-    from common.models.registry import build_backbone
-
     model, source = build_backbone(ModelConfig(backbone=features, weights=weights))
     model = model.to(device).eval()
     cls = NativeXFeatMethod if detection_name == "native" else NetworkMethod
@@ -216,8 +214,6 @@ def guidance_log_weights(
     samples uniformly or fails on the count)."""
     if guidance is None or len(pts0) < 2:
         return None
-    from common.models.ngransac import ngransac_inputs
-
     device = next(guidance.parameters()).device
     with torch.no_grad():
         x = ngransac_inputs(pts0, pts1, ratio).to(device)  # (1, 5, K, 1)

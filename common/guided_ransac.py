@@ -32,7 +32,7 @@ import numpy as np
 import poselib
 
 from common.config import EstimatorConfig
-from common.estimators import as_points, check_inputs, finish, register
+from common.estimator_base import as_points, check_inputs, finish, register
 from common.types import EstimateResult
 
 #: Size of the minimal set of the 5-point essential matrix solver.

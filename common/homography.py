@@ -32,6 +32,7 @@ import torch
 from common import rootsift
 from common.data.errors import BadInputError
 from common.data.io import read_image, resize_pair
+from common.detection import match_detections
 from common.evaluation import FeatureMethod, NetworkMethod, RootSiftMethod
 
 #: Pixel thresholds of the MMA curve.
@@ -369,8 +370,6 @@ def match_features(
     if isinstance(method, RootSiftMethod):
         m = rootsift.ratio_match(f0.native.desc, f1.native.desc, method.ratio)
         return m.idx0.astype(np.int64), m.idx1.astype(np.int64)
-    from common.detection import match_detections
-
     with torch.no_grad():
         m = match_detections(f0.native, f1.native)
     return m.idx0.cpu().numpy().astype(np.int64), m.idx1.cpu().numpy().astype(np.int64)

@@ -1,15 +1,28 @@
-"""Torch helpers of the learner's process: the device and the CPU's float mode.
-Imports torch only."""
+"""The process's machine settings: the torch device, the CPU's float mode, thread
+limits and peak memory. Imports torch (and cv2 where threads are limited) only."""
 
 from __future__ import annotations
 
 import contextlib
+import resource
 from collections.abc import Iterator
+from typing import Any
 
 import torch
 
+#: Environment for every actor process: one thread for OpenCV's, torch's and the
+#: BLAS pools, so N actors on N cores do not oversubscribe them.
+SINGLE_THREAD_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "OPENCV_FOR_THREADS_NUM": "1",
+}
+
 
 def resolve_device(name: str) -> torch.device:
+    """``auto`` (CUDA when present), ``cpu`` or ``cuda[:N]``; CUDA asked for on a
+    machine without it is an error here, not at the first tensor moved."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
@@ -31,3 +44,25 @@ def flush_denormals() -> Iterator[None]:
         yield
     finally:
         torch.set_flush_denormal(False)
+
+
+def limit_to_one_thread() -> Any:
+    """One thread for OpenCV, torch and BLAS: an actor owns exactly one CPU.
+
+    Returns the threadpoolctl limiter (keep it alive) or None when threadpoolctl
+    is not installed.
+    """
+    import cv2
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return None
+    return threadpool_limits(limits=1)
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process in MiB (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

@@ -17,7 +17,7 @@ kind: RayJob
 metadata:
   name: rfp-train
 spec:
-  entrypoint: python -m learner.train --config deploy/configs/cluster.yaml
+  entrypoint: python -m learner train --config deploy/configs/cluster.yaml
   shutdownAfterJobFinishes: true
   submitterPodTemplate:
     spec:

@@ -31,4 +31,4 @@ args=("$@")
 [ ${#args[@]} -eq 0 ] && args=(--config deploy/configs/cluster.yaml)
 # The key, if this shell has one, stays in this shell.
 exec env -u WANDB_API_KEY ray job submit --address "$RAY_ADDRESS" --working-dir . \
-  "${submit_flags[@]}" -- python -m learner.train "${args[@]}"
+  "${submit_flags[@]}" -- python -m learner train "${args[@]}"

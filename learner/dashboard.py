@@ -27,6 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from common.config import Config, ConfigError, WandbConfig, to_dict
+from common.metrics import cumulative_curve
+from common.viz import plot_cumulative_errors
+from learner.eval.report import error_panels
 
 MODES = ("online", "offline", "disabled", "auto")
 #: Seconds to wait for the server to accept the API key (``WANDB_HTTP_TIMEOUT``
@@ -286,9 +289,6 @@ def log_eval_results(
 
     The wandb files go beside ``out_path``. Returns the run id (None if disabled).
     """
-    from common.viz import plot_cumulative_errors
-    from learner.eval_report import error_panels
-
     mode = resolve_mode(mode)
     if mode == "disabled":
         return None
@@ -349,8 +349,6 @@ EVAL_COLUMNS = [
 
 
 def _cdf(errors, x: np.ndarray) -> list[float]:
-    from common.metrics import cumulative_curve
-
     return cumulative_curve(errors, float(x[-1]), len(x))[1].tolist()
 
 

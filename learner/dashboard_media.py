@@ -24,13 +24,17 @@ import torch
 from common.config import Config, EstimatorConfig
 from common.data import build_dataset
 from common.data.errors import BadInputError
+from common.eval_spec import open_dataset, parse_data, parse_methods
 from common.evaluation import (
     NetworkMethod,
+    build_method,
     eval_estimator_config,
     evaluate_pair,
     pair_rng,
 )
 from common.metrics import cumulative_curve
+from common.models.ngransac import load_ngransac
+from common.system import resolve_device
 from common.viz import (
     heatmap_difference,
     keypoint_distribution,
@@ -290,18 +294,10 @@ def actor_memory(*parts) -> dict[str, float]:
 
 
 def eval_match_pictures(cfg, pairs_per_folder: int = 1) -> dict[str, np.ndarray]:
-    """Match pictures of ``rfp eval`` (a :class:`learner.evaluate.EvalConfig`): the
+    """Match pictures of ``rfp eval`` (a :class:`common.eval_spec.EvalConfig`): the
     first pairs of each ``--data`` folder under each method, ground-truth inliers
     green, keyed ``SCENE/PAIR/LABEL``. The pair's estimator seed is the one the
     evaluation used for it, so the caption's error is the one in results.json."""
-    from learner.evaluate import (
-        build_method,
-        open_dataset,
-        parse_data,
-        parse_methods,
-        resolve_device,
-    )
-
     device = resolve_device(cfg.device)
     methods = [
         build_method(s.features, s.weights, s.label, device, cfg.max_keypoints,
@@ -313,8 +309,6 @@ def eval_match_pictures(cfg, pairs_per_folder: int = 1) -> dict[str, np.ndarray]
     )
     guidance = None
     if cfg.estimator == "ngransac":
-        from common.models.ngransac import load_ngransac
-
         guidance = load_ngransac(cfg.ngransac_weights).to(device).eval()
     out: dict[str, np.ndarray] = {}
     index = 0  # the running pair index of rfp eval: the seed of each pair

@@ -19,7 +19,9 @@ from common import sampling
 from common.config import Config
 from common.detection import image_to_tensor
 from common.geometry import normalize_points
+from common.guided_ransac import hypothesis_pool_log_prob
 from common.models.base import FeatureNet
+from common.models.ngransac import ngransac_inputs
 from common.types import Pair, RolloutResult, RolloutTask
 from learner.reinforce import reinforce_surrogate
 
@@ -281,8 +283,6 @@ class Learner:
         """
         if self.ngransac is None or draws.shape[1] < 2:
             return None
-        from common.models.ngransac import ngransac_inputs
-
         p0 = normalize_points(m0, pair.K0)[draws]  # (n_M, k, 2)
         p1 = normalize_points(m1, pair.K1)[draws]
         r = ratio[draws]  # (n_M, k)
@@ -363,8 +363,6 @@ class Learner:
     ) -> torch.Tensor | None:
         if self.opt_ngransac is None or not sample.log_weights:
             return None
-        from common.guided_ransac import hypothesis_pool_log_prob
-
         sc = self.config.sampling
         values = []
         for lw, r in zip(sample.log_weights, runs, strict=True):

@@ -18,9 +18,6 @@ from pathlib import Path
 
 import numpy as np
 
-COMMAND = "plot"
-HELP = "draw loss, pose-error and throughput curves of a run directory to PNG"
-
 #: Step-time parts of ``train_step`` (seconds), stacked in this order.
 TIME_PARTS = {
     "system/data_time": "data",
@@ -156,9 +153,3 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> Path:
     return main(args.run_dir, args.output)
-
-
-if __name__ == "__main__":
-    from learner.cli import stage_main
-
-    stage_main(COMMAND)

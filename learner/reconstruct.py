@@ -33,8 +33,6 @@ from common.config import field_docs, from_namespace
 from common.data.errors import BadInputError
 from common.homography import list_images
 
-COMMAND = "reconstruct"
-HELP = "a folder of images to a COLMAP model (pycolmap SfM) for --data colmap:DATA"
 MATCHERS = ("exhaustive", "sequential")
 
 
@@ -269,9 +267,3 @@ def config_from_args(args: argparse.Namespace) -> ReconstructConfig:
     cfg = from_namespace(ReconstructConfig, args)
     check_config(cfg)
     return cfg
-
-
-if __name__ == "__main__":
-    from learner.cli import stage_main
-
-    stage_main(COMMAND)

@@ -11,10 +11,10 @@ import numpy as np
 
 from common.config import Config
 from common.data.errors import BadInputError
-from common.types import Pair, RolloutResult
-from learner.blackbox import peak_rss_mb
+from common.system import peak_rss_mb
+from common.types import Pair
 from learner.learner import Learner, PairSample
-from rollout.worker import summarize
+from learner.metrics import step_metrics
 
 
 class PairStream:
@@ -59,24 +59,6 @@ class PairStream:
                         f"every training pair is unreadable; last error: {e}"
                     ) from e
         return pairs, ids
-
-
-def step_metrics(results: list[RolloutResult]) -> dict[str, float]:
-    """Scalars of one step's runs (names namespaced for the dashboards)."""
-    summary = summarize(results)
-    reasons = summary.pop("failure_reasons", {})
-    out = {f"train/{k}": v for k, v in summary.items() if k != "runs"}
-    # One scalar per failure reason, so dashboards can plot why runs fail.
-    out.update({f"rollout/failures/{k}": float(v) for k, v in reasons.items()})
-    out["rollout/runs"] = float(len(results))
-    out["rollout/inlier_ratio"] = float(
-        np.mean([r.num_inliers / max(len(r.inliers), 1) for r in results])
-    )
-    out["rollout/gt_inlier_ratio"] = float(
-        np.mean([r.gt_inlier_ratio for r in results])
-    )
-    out["rollout/blackbox_time_mean"] = float(np.mean([r.time_s for r in results]))
-    return out
 
 
 @dataclass

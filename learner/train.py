@@ -1,4 +1,4 @@
-"""The training stage: ``main(config) -> run_dir`` and ``python -m learner.train``.
+"""The training stage: ``main(config) -> run_dir`` (``rfp train``).
 
 Run directory layout::
 
@@ -10,8 +10,8 @@ Run directory layout::
 
 from __future__ import annotations
 
+import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -20,17 +20,31 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.config import Config, save_config, to_dict
+from common.config import (
+    Config,
+    ConfigError,
+    help_text,
+    load_config,
+    preset_path,
+    save_config,
+)
 from common.data import build_dataset
+from common.models.ngransac import NGRansacNet, load_ngransac, save_ngransac
 from common.models.registry import build_backbone, export_backbone
-from learner.blackbox import BlackBox, make_blackbox
-from learner.device import flush_denormals, resolve_device
+from common.system import flush_denormals, resolve_device
+from learner.checkpoint import (
+    CHECKPOINT,
+    load_checkpoint,
+    save_checkpoint,
+    truncate_metrics,
+)
+from learner.dashboard import Dashboard
+from learner.dashboard_media import TrainingMedia, actor_memory
 from learner.learner import Learner
-from learner.step import PairStream, Pipeline, step_metrics, train_step
-
-__all__ = ["PairStream", "Pipeline", "main", "step_metrics", "train_step"]
-
-CHECKPOINT = "checkpoints/last.pt"
+from learner.metrics import flat_metrics, plain
+from learner.step import PairStream, Pipeline, train_step
+from rollout.evaluator import broadcast_state
+from rollout.pool import BlackBox, Runtime
 
 
 def make_run_dir(config: Config) -> Path:
@@ -39,85 +53,15 @@ def make_run_dir(config: Config) -> Path:
     return Path("runs") / time.strftime("%Y%m%d-%H%M%S")
 
 
-def atomic_save(obj: object, path: Path) -> None:
-    """Write to a temporary file, then rename: a kill never leaves half a checkpoint."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop lines logged after the checkpoint so a resumed run has no duplicates."""
-    if not path.exists():
-        return
-    keep = [
-        ln for ln in path.read_text().splitlines() if json.loads(ln)["step"] <= step
-    ]
-    path.write_text("".join(ln + "\n" for ln in keep))
-
-
 def build_ngransac(config: Config):
     if config.estimator.name != "ngransac":
         return None
-    from common.models.ngransac import NGRansacNet, load_ngransac
-
     if config.estimator.ngransac_weights:
         return load_ngransac(config.estimator.ngransac_weights)
     print(
         "NG-RANSAC: no estimator.ngransac_weights given, starting from random weights"
     )
     return NGRansacNet()
-
-
-def _attached(tc) -> bool:
-    """True when training attaches to a cluster rather than a local instance."""
-    address = tc.ray_address or os.environ.get("RAY_ADDRESS")
-    return bool(address) and address != "local"
-
-
-class Runtime:
-    """Where the black box and the validation run: in-process for ``workers = 0``,
-    else Ray actors (a local instance on 127.0.0.1, or the cluster attached to)."""
-
-    def __init__(self, config: Config, blackbox: BlackBox | None = None) -> None:
-        tc = config.train
-        self.started_ray = False
-        self.validator = None
-        self.torch_threads = torch.get_num_threads()
-        if tc.workers > 0:
-            from rollout.actor import start_ray  # Ray only at the edge
-
-            # +1 logical CPU for the evaluator actor, which works only every
-            # val_every steps.
-            self.started_ray = start_ray(tc.ray_address, num_cpus=tc.workers + 1)
-            if self.started_ray and tc.device != "cuda" and not _attached(tc):
-                # Local instance: the actors share this machine's cores with the
-                # learner; torch's pool collapses when its threads are preempted
-                # (measured by rfp bench), so leave the actors their cores.
-                torch.set_num_threads(max(1, (os.cpu_count() or 1) - tc.workers))
-        self.own_blackbox = blackbox is None
-        self.blackbox = blackbox or make_blackbox(config)
-        if tc.val_every > 0:
-            if tc.workers > 0:
-                from rollout.actor import AsyncValidator
-
-                self.validator = AsyncValidator(config)
-            else:
-                from rollout.evaluator import InlineValidator
-
-                self.validator = InlineValidator(config)
-
-    def close(self) -> None:
-        if self.validator is not None:
-            self.validator.close()
-        if self.own_blackbox:
-            self.blackbox.close()
-        torch.set_num_threads(self.torch_threads)
-        if self.started_ray:
-            from rollout.actor import stop_ray
-
-            stop_ray()
 
 
 def main(
@@ -149,14 +93,9 @@ def main(
     stream = PairStream(build_dataset(config.data, "train"), tc.seed)
     metrics_path = run_dir / "metrics.jsonl"
     if resume:
-        state = torch.load(ckpt_path, map_location=device, weights_only=False)
-        learner.load_state_dict(state["learner"])
-        stream.cursor = state["data_cursor"]
-        stream.skipped = state.get("skipped_pairs", 0)
-        _truncate_metrics(metrics_path, learner.step)
+        load_checkpoint(run_dir, learner, stream, device)
+        truncate_metrics(metrics_path, learner.step)
         print(f"resumed {run_dir} at step {learner.step}")
-
-    from learner.dashboard import Dashboard
 
     dashboard = Dashboard(config, run_dir)
     runtime = Runtime(config, blackbox)
@@ -168,23 +107,8 @@ def main(
         dashboard.close()
     export_backbone(learner.model, run_dir / "weights" / f"{config.model.backbone}.pth")
     if learner.ngransac is not None:
-        from common.models.ngransac import save_ngransac
-
         save_ngransac(learner.ngransac, run_dir / "weights" / "ngransac.net")
     return run_dir
-
-
-def _checkpoint(learner: Learner, stream: PairStream, config: Config, run_dir: Path):
-    atomic_save(
-        {
-            "learner": learner.state_dict(),
-            "data_cursor": stream.cursor,
-            "skipped_pairs": stream.skipped,
-            "config": to_dict(config),
-            "torch_rng": torch.get_rng_state(),
-        },
-        run_dir / CHECKPOINT,
-    )
 
 
 def _loop(config, learner, stream, runtime, run_dir, metrics_path, dashboard) -> None:
@@ -198,22 +122,18 @@ def _loop(config, learner, stream, runtime, run_dir, metrics_path, dashboard) ->
         file=sys.stderr,
     )
     validator = runtime.validator
-    from learner.dashboard_media import TrainingMedia, actor_memory
-
     media = TrainingMedia(config, run_dir, dashboard)
     media.begin(learner.step, learner.model, learner.ngransac)
     with metrics_path.open("a") as log:
 
         def write(step: int, metrics: dict) -> None:
-            log.write(json.dumps({"step": step, **_plain(metrics)}) + "\n")
+            log.write(json.dumps({"step": step, **plain(metrics)}) + "\n")
             log.flush()
-            dashboard.log(_plain(metrics), step)
+            dashboard.log(plain(metrics), step)
 
         def collect(wait: bool = False) -> None:
             if validator is None:
                 return
-            from rollout.evaluator import flat_metrics
-
             for summary in validator.poll(wait):
                 # Logged when it arrives, tagged with the version it evaluated.
                 write(learner.step, flat_metrics(summary))
@@ -248,12 +168,10 @@ def _loop(config, learner, stream, runtime, run_dir, metrics_path, dashboard) ->
                 write(step, metrics)
             media.on_step(step, learner.model, learner.ngransac)
             if step % tc.checkpoint_every == 0 or step == tc.iterations:
-                _checkpoint(learner, stream, config, run_dir)
+                save_checkpoint(learner, stream, config, run_dir)
             if validator is not None and (
                 step % tc.val_every == 0 or step == tc.iterations
             ):
-                from rollout.evaluator import broadcast_state
-
                 # Both networks: validation with NG-RANSAC runs the learner's one.
                 validator.submit(
                     broadcast_state(learner.model, learner.ngransac),
@@ -269,15 +187,68 @@ def _loop(config, learner, stream, runtime, run_dir, metrics_path, dashboard) ->
     bar.close()
 
 
-def _plain(metrics: dict) -> dict:
-    return {k: float(v) for k, v in metrics.items()}
+# ------------------------------------------------------------------------ CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``rfp train`` flags: --config, --set and the shortcuts of common keys."""
+    parser.description = (
+        "Train on the configured data (default: synthetic scenes). "
+        "Configuration: defaults, then --config YAML, then --set overrides, then "
+        "the shortcut flags."
+    )
+    parser.epilog = "configuration keys (for --set key=value):\n" + help_text()
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    p = parser
+    p.add_argument(
+        "--config",
+        help="YAML file or preset name in deploy/configs (default, paper, local)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one configuration key, e.g. --set train.lr_features=1e-6",
+    )
+    p.add_argument("--workers", type=int, help="rollout actors (0: in-process)")
+    p.add_argument("--iterations", type=int, help="optimiser steps")
+    p.add_argument("--run-dir", help="run directory (default runs/<time>)")
+    p.add_argument(
+        "--wandb", choices=["online", "offline", "disabled", "auto"], help="wandb mode"
+    )
+    p.add_argument("--device", help="auto, cpu or cuda")
+    p.add_argument("--seed", type=int, help="seed of sampling and data order")
+    p.add_argument(
+        "--resume",
+        metavar="RUN_DIR",
+        help="continue the run in RUN_DIR from its last checkpoint "
+        "(its config.yaml, then any flags given here)",
+    )
 
 
-def cli(argv: list[str] | None = None) -> Path:
-    from learner.cli import main as cli_main
+def _config_from_args(args: argparse.Namespace) -> Config:
+    # Not config_from_args: the CLI then calls run(args), which passes --resume.
+    overrides = list(args.overrides)
+    shortcut = {
+        "train.workers": args.workers,
+        "train.iterations": args.iterations,
+        "run_dir": args.run_dir,
+        "wandb.mode": args.wandb,
+        "train.device": args.device,
+        "train.seed": args.seed,
+    }
+    if args.resume:
+        shortcut["run_dir"] = args.resume
+        path = Path(args.resume) / "config.yaml"
+        if args.config:
+            raise ConfigError("--resume takes its run's config.yaml; drop --config")
+    else:
+        path = preset_path(args.config) if args.config else None
+    overrides += [f"{k}={v}" for k, v in shortcut.items() if v is not None]
+    return load_config(path, overrides)
 
-    return cli_main(["train", *(argv if argv is not None else sys.argv[1:])])
 
-
-if __name__ == "__main__":
-    cli()
+def run(args: argparse.Namespace) -> Path:
+    """``rfp train``: the configuration of ``args``, trained (resumed with
+    ``--resume``); returns the run directory."""
+    return main(_config_from_args(args), resume=bool(args.resume))

@@ -1,4 +1,7 @@
-"""Ray at the edge: rollout actors around the plain ``RolloutWorker`` and their pool.
+"""Ray at the edge: every Ray class (the rollout actors around the plain
+``RolloutWorker`` and their pool, the validation and pair-evaluation actors) and
+the Ray session (:func:`start_ray`, :func:`stop_ray`). The only module that
+imports Ray; :mod:`rollout.pool` chooses between it and the in-process pool.
 
 One Ray call per actor per dispatch (a chunk of runs), not one per run: a black-box
 run takes milliseconds to a few hundred, and a Ray call costs about a millisecond.
@@ -16,10 +19,14 @@ from pathlib import Path
 
 import numpy as np
 import ray
+import torch
 
 from common.config import Config, EstimatorConfig
+from common.eval_spec import EvalConfig
+from common.system import SINGLE_THREAD_ENV, peak_rss_mb
 from common.types import RolloutResult, RolloutTask
-from learner.blackbox import peak_rss_mb
+from rollout.evaluator import PairEvaluator, ValidationWorker
+from rollout.worker import RolloutWorker
 
 #: Set for a single-node instance: Ray then binds and advertises 127.0.0.1 instead of
 #: the machine's outward address. Never set when attaching to a cluster.
@@ -27,15 +34,6 @@ LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 
 #: The variables through which Ray finds its authentication mode and token.
 AUTH_ENV = ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH")
-
-#: Environment for every actor process: one thread for OpenCV's, torch's and the
-#: BLAS pools, so N actors on N cores do not oversubscribe them.
-SINGLE_THREAD_ENV = {
-    "OMP_NUM_THREADS": "1",
-    "OPENBLAS_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "OPENCV_FOR_THREADS_NUM": "1",
-}
 
 
 @ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=-1)
@@ -47,8 +45,6 @@ class RolloutActor:
     """
 
     def __init__(self, cfg: EstimatorConfig) -> None:
-        from rollout.worker import RolloutWorker
-
         self.worker = RolloutWorker(cfg)
         self.busy_s = 0.0
 
@@ -70,10 +66,6 @@ class EvaluatorActor:
     (wraps :class:`rollout.evaluator.ValidationWorker`)."""
 
     def __init__(self, config: Config) -> None:
-        import torch
-
-        from rollout.evaluator import ValidationWorker
-
         # Forward passes only; DISK's large logits leave denormal floats, which
         # CPUs handle far slower than normal ones.
         torch.set_flush_denormal(True)
@@ -88,14 +80,10 @@ class EvaluatorActor:
 
 @ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=-1)
 class PairEvalActor:
-    """``rfp eval --workers N``: one :class:`learner.evaluate.PairEvaluator` per
+    """``rfp eval --workers N``: one :class:`rollout.evaluator.PairEvaluator` per
     actor (its own copy of the networks), one pair per call."""
 
-    def __init__(self, cfg) -> None:
-        import torch
-
-        from learner.evaluate import PairEvaluator
-
+    def __init__(self, cfg: EvalConfig) -> None:
         torch.set_num_threads(1)
         self.evaluator = PairEvaluator(cfg, quiet=True)
 
@@ -186,6 +174,14 @@ def start_ray(address: str | None, num_cpus: int) -> bool:
         _release_local_auth()
         raise
     return True
+
+
+def free_cpus() -> float | None:
+    """Logical CPUs free in the Ray instance this process is connected to; None
+    when it is connected to none."""
+    if not ray.is_initialized():
+        return None
+    return ray.available_resources().get("CPU", 0)
 
 
 def stop_ray() -> None:

@@ -1,5 +1,6 @@
-"""Validation off the learner's critical path: a plain class (no Ray) holding its own
-copies of the networks, which the Ray evaluator actor wraps.
+"""Evaluation as plain classes (no Ray), which the Ray actors wrap: validation off
+the learner's critical path (:class:`ValidationWorker`, with its own copies of the
+networks) and the pair evaluator of ``rfp eval`` (:class:`PairEvaluator`).
 
 It applies a broadcast (:func:`broadcast_state`: the feature network and, with
 ``estimator.name=ngransac``, the NG-RANSAC network) only if its version is newer
@@ -11,21 +12,29 @@ seeds: guided by the broadcast network (``eval/...``) and with uniform sampling
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import torch
 
-from common.config import Config
+from common.config import Config, EstimatorConfig
 from common.data import build_dataset
 from common.data.errors import BadInputError
+from common.eval_spec import EvalConfig, open_dataset, parse_data, parse_methods
 from common.evaluation import (
+    FeatureMethod,
     NetworkMethod,
+    build_method,
     eval_estimator_config,
     evaluate_matches,
+    evaluate_pair,
     json_record,
     pair_rng,
 )
 from common.metrics import scene_summary
+from common.models.ngransac import NGRansacNet, load_ngransac
 from common.models.registry import build_backbone
+from common.system import resolve_device
 
 
 def numpy_state_dict(module: torch.nn.Module) -> dict[str, np.ndarray]:
@@ -63,8 +72,6 @@ class ValidationWorker:
         self.estimator = eval_estimator_config(config.estimator)
         self.ngransac = None
         if config.estimator.name == "ngransac":
-            from common.models.ngransac import NGRansacNet
-
             # Its weights always come with the first broadcast.
             self.ngransac = NGRansacNet().eval()
         dataset = build_dataset(config.data, "val")
@@ -131,28 +138,6 @@ def _summary(records: list[dict]) -> dict:
     return summary
 
 
-def flat_metrics(summary: dict) -> dict[str, float]:
-    """``eval/`` scalars of a validation summary (``eval/uniform/`` for the
-    uniform-weights control of NG-RANSAC)."""
-    out = {"eval/version": float(summary["version"]), "eval/pairs": summary["pairs"]}
-    if summary.get("ngransac_version", -1) >= 0:
-        out["eval/ngransac_version"] = float(summary["ngransac_version"])
-    out.update(_scalars(summary, "eval/"))
-    if "uniform" in summary:
-        out.update(_scalars(summary["uniform"], "eval/uniform/"))
-    return out
-
-
-def _scalars(summary: dict, prefix: str) -> dict[str, float]:
-    out = {f"{prefix}failures": float(summary["failures"])}
-    for form in ("auc", "auc_yi"):
-        for t, v in summary[form].items():
-            out[f"{prefix}{form}@{t}"] = float(v)
-    for k, v in summary["stats"].items():
-        out[f"{prefix}{k}"] = float(v)
-    return out
-
-
 class InlineValidator:
     """The validator of ``workers = 0``: evaluates in the learner's process at once."""
 
@@ -169,3 +154,63 @@ class InlineValidator:
 
     def close(self) -> None:
         pass
+
+
+class PairEvaluator:
+    """Everything one process needs to evaluate pairs: the methods, the estimator,
+    NG-RANSAC's network and the opened datasets. Built in the driver for
+    ``--workers 0`` and once per Ray actor otherwise; both give the same records,
+    since each pair's estimator seed depends on its running index only."""
+
+    def __init__(self, cfg: EvalConfig, quiet: bool = False) -> None:
+        device = resolve_device(cfg.device)
+        self.specs = parse_methods(cfg.features, cfg.weights)
+        self.methods: list[FeatureMethod] = []
+        for s in self.specs:
+            m = build_method(
+                s.features,
+                s.weights,
+                s.label,
+                device,
+                cfg.max_keypoints,
+                cfg.nms_radius,
+                cfg.detection if s.features == "xfeat" else "paper",
+            )
+            if m.source and not quiet:
+                print(f"{s.label}: {m.source}", file=sys.stderr)
+            self.methods.append(m)
+        self.est_cfg = eval_estimator_config(
+            EstimatorConfig(name=cfg.estimator, ngransac_weights=cfg.ngransac_weights)
+        )
+        self.guidance = None
+        if cfg.estimator == "ngransac":
+            self.guidance = load_ngransac(cfg.ngransac_weights).to(device).eval()
+        self.datasets = []
+        for text in cfg.data:
+            spec = parse_data(text)
+            ds = open_dataset(spec, cfg)
+            n = len(ds) if cfg.max_pairs is None else min(len(ds), cfg.max_pairs)
+            self.datasets.append((spec, ds, n))
+        self.seed = cfg.seed
+
+    def items(self) -> list[tuple[int, int, int]]:
+        """``(dataset, pair, running index)`` of every pair to evaluate."""
+        out, index = [], 0
+        for d, (_, _, n) in enumerate(self.datasets):
+            for i in range(n):
+                out.append((d, i, index))
+                index += 1
+        return out
+
+    def evaluate(self, d: int, i: int, index: int) -> dict[str, dict]:
+        """Records of one pair, per method label."""
+        pair = self.datasets[d][1][i]
+        with torch.no_grad():
+            return {
+                m.label: json_record(
+                    evaluate_pair(
+                        pair, m, self.est_cfg, pair_rng(self.seed, index), self.guidance
+                    )
+                )
+                for m in self.methods
+            }

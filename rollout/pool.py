@@ -1,16 +1,23 @@
-"""Where the learner's tasks run: in-process (``workers = 0``) or on Ray actors.
+"""Where a step's runs execute: in-process (``train.workers = 0``) or on Ray actors,
+behind one interface, and the :class:`Runtime` that chooses them from the config.
 
-Both expose ``run(tasks) -> results`` (results in task order) and ``close()``; the
-training loop does not know which one it has.
+Both pools expose ``submit(tasks) -> handle``, ``gather(handle) -> results``
+(results in task order), ``run(tasks)`` and ``close()``; the training loop does not
+know which one it has. Ray is imported only when a configuration asks for actors:
+an in-process run never loads it.
 """
 
 from __future__ import annotations
 
-import resource
+import os
+from collections.abc import Callable
 from typing import Protocol
+
+import torch
 
 from common.config import Config, EstimatorConfig
 from common.types import RolloutResult, RolloutTask
+from rollout.evaluator import InlineValidator, PairEvaluator
 from rollout.worker import RolloutWorker
 
 
@@ -26,7 +33,7 @@ class BlackBox(Protocol):
     def close(self) -> None: ...
 
 
-class InProcessBlackBox:
+class InProcessPool:
     """The black box in the learner's own process (debugging, unit tests)."""
 
     def __init__(self, cfg: EstimatorConfig) -> None:
@@ -46,14 +53,80 @@ class InProcessBlackBox:
         pass
 
 
-def make_blackbox(config: Config) -> BlackBox:
+def make_pool(config: Config) -> BlackBox:
+    """The pool ``config.train.workers`` asks for (0: in-process)."""
     if config.train.workers == 0:
-        return InProcessBlackBox(config.estimator)
-    from rollout.actor import RolloutPool  # Ray only at the edge
+        return InProcessPool(config.estimator)
+    from rollout.actor import RolloutPool  # Ray only when actors are asked for
 
     return RolloutPool.from_config(config)
 
 
-def peak_rss_mb() -> float:
-    """Peak resident memory of this process in MiB (Linux reports KiB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+def _attached(tc) -> bool:
+    """True when training attaches to a cluster rather than a local instance."""
+    address = tc.ray_address or os.environ.get("RAY_ADDRESS")
+    return bool(address) and address != "local"
+
+
+class Runtime:
+    """Where the black box and the validation run: in-process for ``workers = 0``,
+    else Ray actors (a local instance on 127.0.0.1, or the cluster attached to)."""
+
+    def __init__(self, config: Config, blackbox: BlackBox | None = None) -> None:
+        tc = config.train
+        self.started_ray = False
+        self.validator = None
+        self.torch_threads = torch.get_num_threads()
+        if tc.workers > 0:
+            from rollout.actor import start_ray  # Ray only when actors are asked for
+
+            # +1 logical CPU for the evaluator actor, which works only every
+            # val_every steps.
+            self.started_ray = start_ray(tc.ray_address, num_cpus=tc.workers + 1)
+            if self.started_ray and tc.device != "cuda" and not _attached(tc):
+                # Local instance: the actors share this machine's cores with the
+                # learner; torch's pool collapses when its threads are preempted
+                # (measured by rfp bench), so leave the actors their cores.
+                torch.set_num_threads(max(1, (os.cpu_count() or 1) - tc.workers))
+        self.own_blackbox = blackbox is None
+        self.blackbox = blackbox or make_pool(config)
+        if tc.val_every > 0:
+            if tc.workers > 0:
+                from rollout.actor import AsyncValidator
+
+                self.validator = AsyncValidator(config)
+            else:
+                self.validator = InlineValidator(config)
+
+    def close(self) -> None:
+        if self.validator is not None:
+            self.validator.close()
+        if self.own_blackbox:
+            self.blackbox.close()
+        torch.set_num_threads(self.torch_threads)
+        if self.started_ray:
+            from rollout.actor import stop_ray
+
+            stop_ray()
+
+
+def evaluate_pairs(
+    cfg,
+    evaluator: PairEvaluator,
+    items: list[tuple[int, int, int]],
+    on_done: Callable[[], None] | None = None,
+) -> list[dict]:
+    """Records of ``items`` ``(dataset, pair, index)`` in order: in this process
+    with ``evaluator`` for ``cfg.workers = 0``, else on ``cfg.workers`` Ray actors
+    (one :class:`PairEvaluator` each; the same records, since each pair's seed
+    depends on its index only)."""
+    if cfg.workers > 0:
+        from rollout.actor import evaluate_on_actors  # Ray only when asked for
+
+        return evaluate_on_actors(cfg, items, cfg.workers, on_done=on_done)
+    out = []
+    for d, i, index in items:
+        out.append(evaluator.evaluate(d, i, index))
+        if on_done is not None:
+            on_done()
+    return out

@@ -23,6 +23,7 @@ from common.geometry import (
     pose_loss,
     sampson_error_sq,
 )
+from common.system import limit_to_one_thread
 from common.types import EstimateResult, RolloutResult, RolloutTask
 
 #: A correspondence is a ground-truth inlier below this squared Sampson error
@@ -30,28 +31,6 @@ from common.types import EstimateResult, RolloutResult, RolloutTask
 GT_INLIER_SAMPSON_SQ = 1e-6
 #: Pose error (degrees) given to a failed run.
 FAILED_ERROR = 180.0
-
-
-def limit_to_one_thread() -> Any:
-    """One thread for OpenCV, torch and BLAS: an actor owns exactly one CPU.
-
-    Returns the threadpoolctl limiter (keep it alive) or None when threadpoolctl
-    is not installed.
-    """
-    import cv2
-
-    cv2.setNumThreads(1)
-    try:
-        import torch
-    except ImportError:
-        pass
-    else:
-        torch.set_num_threads(1)
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return None
-    return threadpool_limits(limits=1)
 
 
 def gt_inlier_mask(

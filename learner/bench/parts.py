@@ -25,6 +25,7 @@ from common import sampling
 from common.config import EstimatorConfig, ModelConfig, SamplingConfig, field_docs
 from common.detection import image_to_tensor
 from common.geometry import essential_from_pose
+from common.models.registry import build_backbone
 from common.types import Pair, RolloutTask
 from learner.reinforce import reinforce_surrogate
 from rollout.worker import RolloutWorker
@@ -251,8 +252,6 @@ def learner_cost(
     One untimed pair first (the smallest) pays the one-off costs (allocator, kernel
     selection) for all sizes.
     """
-    from common.models.registry import build_backbone
-
     model, message = build_backbone(ModelConfig(backbone=backbone, weights=weights))
     model = model.to(device).train()
     generator = torch.Generator(device=device).manual_seed(0)

@@ -16,11 +16,10 @@ import time
 
 from common.config import EstimatorConfig
 from common.types import RolloutTask
+from rollout.worker import RolloutWorker
 
 
 def _serve(cfg: EstimatorConfig, inbox, outbox) -> None:
-    from rollout.worker import RolloutWorker
-
     worker = RolloutWorker(cfg, limit_threads=True)
     for tasks, start_at in iter(inbox.get, None):
         # Start together: the first process would otherwise run alone while the

@@ -36,7 +36,7 @@ import torch
 from common.config import Config
 from common.detection import image_to_tensor
 from common.types import Pair, RolloutTask
-from learner.bench_parts import StageTimer, device_sync
+from learner.bench.parts import StageTimer, device_sync
 from rollout.worker import RolloutWorker
 
 

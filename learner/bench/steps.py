@@ -1,10 +1,8 @@
 """Sections 3-5 of ``rfp bench`` without Ray: the learner's cost per pair at several
 sizes, full training steps on a given black box (in-process or the actor pool that
-``learner.bench`` passes in) with their bound, and the paper's reference loop."""
+``learner.bench.bench`` passes in) with their bound, and the paper's reference loop."""
 
 from __future__ import annotations
-
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -17,16 +15,20 @@ from common.config import (
     SamplingConfig,
     TrainConfig,
 )
-from learner.bench_parts import learner_cost, parse_size
-
-if TYPE_CHECKING:
-    from learner.bench import BenchConfig
+from common.data import render_pair
+from common.data.synthetic import SyntheticDataset
+from common.models.registry import build_backbone
+from common.system import resolve_device
+from learner.bench.config import BenchConfig
+from learner.bench.parts import learner_cost, parse_size
+from learner.bench.reference import ReferenceLoop
+from learner.learner import Learner
+from learner.step import PairStream, Pipeline, train_step
+from rollout.pool import InProcessPool
 
 
 def learner_section(cfg: BenchConfig, sizes, bar) -> list[dict]:
     """Section 3: rows per backbone, device and size (sizes vary fastest)."""
-    from common.data import render_pair
-
     sc = SamplingConfig(num_keypoints=cfg.num_keypoints)
     pairs = [render_pair(cfg.seed, H, W) for H, W in sizes]
     rows = []
@@ -65,8 +67,6 @@ def step_config(
 def step_pairs(cfg: BenchConfig):
     """A few synthetic pairs, rendered before any timing (the data loader's
     prefetch is not what is measured)."""
-    from common.data.synthetic import SyntheticDataset
-
     H, W = parse_size(cfg.step_image_size)
     dataset = SyntheticDataset(num_pairs=4, first_seed=cfg.seed, height=H, width=W)
     for i in range(len(dataset)):
@@ -80,11 +80,6 @@ def measure_steps(
     """Median of timed ``train_step`` calls, with the bound. ``warmup``: one
     untimed step first (once per process is enough: the one-off costs are the
     allocator's and the kernels', not the learner object's)."""
-    from common.models.registry import build_backbone
-    from learner.device import resolve_device
-    from learner.learner import Learner
-    from learner.step import PairStream, Pipeline, train_step
-
     device = resolve_device(config.train.device)
     learner = Learner(config, build_backbone(config.model)[0], device)
     stream = PairStream(dataset, cfg.seed)
@@ -150,8 +145,6 @@ def step_section(cfg: BenchConfig, pool, actors: int, dataset, bar) -> list[dict
     with the parts measured alone: black-box time per run and learner time of the
     in-process step (nothing else runs then).
     """
-    from learner.blackbox import InProcessBlackBox
-
     rows = []
     for batch in sorted({1, cfg.step_batch}):
         alone = None
@@ -160,7 +153,7 @@ def step_section(cfg: BenchConfig, pool, actors: int, dataset, bar) -> list[dict
             mode += ", pipelined" if staleness else ""
             bar.set_description(f"4 step: B={batch}, {mode}")
             config = step_config(cfg, batch, workers, staleness)
-            blackbox = InProcessBlackBox(config.estimator) if workers == 0 else pool
+            blackbox = InProcessPool(config.estimator) if workers == 0 else pool
             row = measure_steps(
                 cfg, config, dataset, blackbox, max(workers, 1), warmup=not rows
             )
@@ -176,10 +169,6 @@ def step_section(cfg: BenchConfig, pool, actors: int, dataset, bar) -> list[dict
 
 
 def reference_section(cfg: BenchConfig, dataset, bar) -> dict:
-    from common.models.registry import build_backbone
-    from learner.bench_reference import ReferenceLoop
-    from learner.device import resolve_device
-
     bar.set_description("5 reference loop")
     config = step_config(cfg, 1, 0)
     device = resolve_device(config.train.device)

@@ -34,9 +34,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from common.config import field_docs, from_namespace
 from common.data.io import read_image, resize_pair
+from common.eval_spec import parse_methods
 from common.evaluation import build_method
 from common.homography import (
     D2NET_EXCLUDED,
@@ -54,9 +56,10 @@ from common.homography import (
     read_sequence,
     write_sequence,
 )
+from common.system import resolve_device
+from common.viz import save_png
+from learner.eval.report import add_feature_arguments, write_report
 
-COMMAND = "eval-homography"
-HELP = "mean matching accuracy on HPatches-style or generated homography sequences"
 GROUPS = ("illumination", "viewpoint")
 
 
@@ -95,8 +98,6 @@ class HomographyEvalConfig:
 
 
 def check_config(cfg: HomographyEvalConfig) -> None:
-    from learner.evaluate import parse_methods
-
     if (cfg.images is None) == (cfg.hpatches is None):
         raise ValueError("give exactly one of --images DIR and --hpatches DIR")
     if cfg.save_sequences is not None and cfg.images is None:
@@ -185,10 +186,6 @@ def group_summaries(records: list[dict]) -> dict:
 
 def run(cfg: HomographyEvalConfig) -> dict:
     """Evaluate every method on every sequence; returns the results content."""
-    from tqdm import tqdm
-
-    from learner.evaluate import parse_methods, resolve_device
-
     check_config(cfg)
     device = resolve_device(cfg.device)
     specs = parse_methods(cfg.features, cfg.weights)
@@ -274,9 +271,6 @@ def plot_mma(results: dict) -> np.ndarray:
 
 def main(cfg: HomographyEvalConfig) -> Path:
     """Run ``rfp eval-homography``; returns the JSON path (.md and .png beside)."""
-    from common.viz import save_png
-    from learner.eval_report import write_report
-
     results = run(cfg)
     path = Path(cfg.output)
     write_report(path, results, markdown_table(results))
@@ -288,8 +282,6 @@ def main(cfg: HomographyEvalConfig) -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``rfp eval-homography`` flags (one per config field)."""
     docs = {k: v.replace("``", "") for k, v in field_docs(HomographyEvalConfig).items()}
-    from learner.eval_report import add_feature_arguments
-
     a = parser.add_argument
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", metavar="DIR", help=docs["images"])

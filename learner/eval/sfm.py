@@ -39,16 +39,18 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from common import sfm
 from common.config import field_docs, from_namespace
 from common.data.errors import BadInputError
 from common.data.io import read_image, resize_pair
+from common.data.yi import read_calibration
+from common.eval_spec import parse_methods
 from common.evaluation import build_method
 from common.homography import extract_features, list_images, match_features
-
-COMMAND = "eval-sfm"
-HELP = "structure from motion (COLMAP) from our key points and matches: Table 2"
+from common.system import resolve_device
+from learner.eval.report import add_feature_arguments, write_report
 
 
 @dataclass(frozen=True)
@@ -91,8 +93,6 @@ class SfmEvalConfig:
 
 
 def check_config(cfg: SfmEvalConfig) -> None:
-    from learner.evaluate import parse_methods
-
     if cfg.images is None:
         raise ValueError("--images DIR: the folder to reconstruct")
     if cfg.camera not in sfm.CAMERA_PRIORS:
@@ -116,8 +116,6 @@ def image_list(cfg: SfmEvalConfig) -> tuple[Path, list[str], dict[str, np.ndarra
     if not yi:
         names = [p.name for p in list_images(root)][: cfg.max_images]
         return root, names, {}
-    from common.data.yi import read_calibration
-
     lists = [
         [ln.strip() for ln in (root / f).read_text().splitlines() if ln.strip()]
         for f in ("images.txt", "calibration.txt")
@@ -156,10 +154,6 @@ def _mean(values) -> float | None:
 
 def run(cfg: SfmEvalConfig) -> dict:
     """Features, matches, verification and mapping per method; the results."""
-    from tqdm import tqdm
-
-    from learner.evaluate import parse_methods, resolve_device
-
     check_config(cfg)
     sfm.require_pycolmap()
     specs = parse_methods(cfg.features, cfg.weights)
@@ -253,8 +247,6 @@ def run(cfg: SfmEvalConfig) -> dict:
 
 def _reconstruct(cfg, folder, image_dir, keypoints, pair_matches, secs) -> dict:
     """Write one method's features, verify, map; its results entry."""
-    from tqdm import tqdm
-
     db = folder / "database.db"
     with sfm.colmap_log(cfg.verbose):
         sfm.write_features(db, keypoints, pair_matches)
@@ -321,8 +313,6 @@ def markdown_table(results: dict) -> str:
 
 def main(cfg: SfmEvalConfig) -> Path:
     """Run ``rfp eval-sfm``; returns the JSON path (.md and models beside)."""
-    from learner.eval_report import write_report
-
     results = run(cfg)
     path = Path(cfg.output)
     write_report(path, results, markdown_table(results))
@@ -335,8 +325,6 @@ def main(cfg: SfmEvalConfig) -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``rfp eval-sfm`` flags (one per config field)."""
     docs = {k: v.replace("``", "") for k, v in field_docs(SfmEvalConfig).items()}
-    from learner.eval_report import add_feature_arguments
-
     a = parser.add_argument
     a("--images", metavar="DIR", required=True, help=docs["images"])
     add_feature_arguments(a, docs, " Repeat to compare methods side by side.")

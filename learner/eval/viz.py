@@ -17,6 +17,13 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from common.config import EstimatorConfig, field_docs, from_namespace
+from common.eval_spec import (
+    FORMATS,
+    EvalConfig,
+    open_dataset,
+    parse_data,
+    parse_methods,
+)
 from common.evaluation import (
     NetworkMethod,
     build_method,
@@ -24,19 +31,9 @@ from common.evaluation import (
     evaluate_pair,
     pair_rng,
 )
+from common.system import resolve_device
 from common.viz import checkpoint_pictures, matches_picture, save_png
-from learner.eval_report import add_feature_arguments
-from learner.evaluate import (
-    FORMATS,
-    EvalConfig,
-    open_dataset,
-    parse_data,
-    parse_methods,
-    resolve_device,
-)
-
-COMMAND = "viz"
-HELP = "pictures: matches, heat-map and match-probability changes between checkpoints"
+from learner.eval.report import add_feature_arguments
 
 
 @dataclass(frozen=True)
@@ -140,9 +137,3 @@ def config_from_args(args: argparse.Namespace) -> VizConfig:
     cfg = from_namespace(VizConfig, args, tuples=("features", "pairs"))
     parse_methods(cfg.features, cfg.weights)
     return replace(cfg, pairs=cfg.pairs or (0,))
-
-
-if __name__ == "__main__":
-    from learner.cli import stage_main
-
-    stage_main(COMMAND)

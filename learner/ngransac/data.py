@@ -3,20 +3,22 @@
 A pair becomes an :class:`InitItem`: the network's input (normalised coordinates and
 the matching ratio), the target ``log q`` and the ground-truth inliers. A
 :class:`Source` makes items either with the deterministic test procedure or with the
-training sampler (see :mod:`learner.ngransac_init`).
+training sampler (see :mod:`learner.ngransac.init`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from common import sampling
+from common.config import ModelConfig
 from common.data.errors import BadInputError
+from common.detection import image_to_tensor
+from common.evaluation import build_method
 from common.geometry import essential_from_pose, normalize_points
 from common.models.ngransac import (
     NGRansacNet,
@@ -25,10 +27,9 @@ from common.models.ngransac import (
     ngransac_inputs,
     sampson_error_sq_torch,
 )
+from common.models.registry import build_backbone
 from common.types import Pair
-
-if TYPE_CHECKING:  # the stage imports this module
-    from learner.ngransac_init import NGRansacInitConfig
+from learner.ngransac.config import NGRansacInitConfig
 
 
 @dataclass
@@ -77,16 +78,11 @@ class Source:
         self.method = None
         self.model = None
         if cfg.correspondences == "detect":
-            from common.evaluation import build_method
-
             self.method = build_method(
                 cfg.features, cfg.weights, "", device, cfg.max_keypoints
             )
             self.message = self.method.source or cfg.features
         else:
-            from common.config import ModelConfig
-            from common.models.registry import build_backbone
-
             model, self.message = build_backbone(ModelConfig(cfg.features, cfg.weights))
             self.model = model.to(device).eval()
             for p in self.model.parameters():
@@ -119,8 +115,6 @@ class Source:
     @torch.no_grad()
     def _sample(self, pair: Pair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One draw of the training sampler (as ``Learner._sample_pair``)."""
-        from common.detection import image_to_tensor
-
         kpts, descs = [], []
         for image in (pair.image0, pair.image1):
             score, desc_map = self.model(image_to_tensor(image, self.device))

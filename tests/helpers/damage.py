@@ -47,9 +47,9 @@ from common.models.base import FeatureNet
 from common.models.dense import crop_map
 from common.models.disk import DISK
 from common.types import Pair, RolloutResult
-from learner.blackbox import make_blackbox
 from learner.learner import Learner
 from learner.step import PairStream
+from rollout.pool import make_pool
 
 
 def _key(image: torch.Tensor) -> tuple:
@@ -142,7 +142,7 @@ def evaluate(
     own sampler and task seeds, no gradient) and run the black box: the same random
     numbers for every model evaluated."""
     cfg = with_overrides(config, train=dict(seed=seed, train_features=False))
-    blackbox = make_blackbox(cfg)
+    blackbox = make_pool(cfg)
     try:
         sampler = Learner(cfg, model, "cpu")
         results: list[RolloutResult] = []
@@ -182,7 +182,7 @@ def train(
     """
     learner = Learner(config, model, "cpu")
     stream = PairStream(dataset, config.train.seed)
-    blackbox = make_blackbox(config)
+    blackbox = make_pool(config)
     rng = np.random.default_rng(config.train.seed)
     history = []
     try:

@@ -1,7 +1,7 @@
 """``rfp reconstruct`` against ground truth: relative poses of a pairs-layout
 scene's pairs, reconstructed from its images alone, against the stored ones.
 
-``python -m tests.learner.reconstruct_check [SCENE ...]`` is the bigger
+``python -m tests.helpers.reconstruct_check [SCENE ...]`` is the bigger
 measurement kept out of the suite: the Strecha training scenes at their stored
 resolution (1024 px, SIFT at full size, one camera, 2 threads). Measured on
 2 busy cores (rotation / translation-direction error, median and max, degrees):

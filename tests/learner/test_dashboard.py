@@ -30,7 +30,7 @@ from learner.dashboard import (
     wandb_history,
 )
 from learner.dashboard_media import SCENE_COLUMNS
-from tests.learner.test_train import FAST
+from tests.helpers.configs import FAST
 
 
 @pytest.fixture
@@ -274,8 +274,8 @@ def test_wandb_file_reader_handles_records_across_blocks(tmp_path, no_credential
 
 
 def test_rfp_eval_logs_table_curves_and_matches(tmp_path, no_credentials):
-    from learner.evaluate import EvalConfig
-    from learner.evaluate import main as eval_main
+    from common.eval_spec import EvalConfig
+    from learner.eval.pose import main as eval_main
 
     out = tmp_path / "eval" / "results.json"
     cfg = EvalConfig(

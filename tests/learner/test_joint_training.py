@@ -38,10 +38,10 @@ from common.guided_ransac import (
 )
 from common.models.ngransac import load_ngransac
 from common.models.registry import build_backbone
-from learner.blackbox import InProcessBlackBox
 from learner.cli import main as cli_main
 from learner.learner import Learner
 from learner.reinforce import reinforce_surrogate
+from rollout.pool import InProcessPool
 
 WEIGHTS = Path(__file__).resolve().parents[2] / ".." / "shared" / "weights"
 DISK = WEIGHTS / "disk_depth.pth"
@@ -91,7 +91,7 @@ def snapshot(module: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 def one_step(learner: Learner, pair):
     samples, tasks = learner.sample([pair], [0])
-    results = InProcessBlackBox(learner.config.estimator).run(tasks)
+    results = InProcessPool(learner.config.estimator).run(tasks)
     return samples, tasks, results
 
 

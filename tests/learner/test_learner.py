@@ -7,9 +7,9 @@ import pytest
 from common.config import Config, with_overrides
 from common.data import build_dataset
 from common.models.registry import build_backbone
-from learner.blackbox import InProcessBlackBox
 from learner.learner import Learner
 from learner.step import PairStream, train_step
+from rollout.pool import InProcessPool
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -25,7 +25,7 @@ def _config(**train) -> Config:
     )
 
 
-class RecordingBlackBox(InProcessBlackBox):
+class RecordingBlackBox(InProcessPool):
     """The real in-process black box, keeping every task it was given."""
 
     def __init__(self, cfg) -> None:

@@ -30,7 +30,7 @@ from concurrent.futures import ProcessPoolExecutor
 import pytest
 
 from tests.conftest import DISK_WEIGHTS
-from tests.learner.damage import run_arm
+from tests.helpers.damage import run_arm
 
 #: Most key points on the tiles: their share of the key-point mass goes from
 #: about 0.3 (DISK) to 0.8.

@@ -11,7 +11,7 @@ import pytest
 from common.data import ColmapDataset, PairsDataset, open_folder
 from learner.cli import main as cli
 from learner.reconstruct import ReconstructConfig, main
-from tests.learner.reconstruct_check import pose_errors
+from tests.helpers.reconstruct_check import pose_errors
 
 FOUNTAIN = (
     Path(__file__).resolve().parents[3]

@@ -16,10 +16,10 @@ from common.data import build_dataset
 from common.models.ngransac import load_ngransac
 from common.models.registry import build_backbone
 from learner import train
-from learner.blackbox import InProcessBlackBox
 from learner.learner import Learner
+from rollout.pool import InProcessPool
 from tests.conftest import SHARED
-from tests.learner.test_train import FAST
+from tests.helpers.configs import FAST
 
 PUBLIC_NET = SHARED / "weights" / "ngransac_weights_e2e_E_rs_r0.80_.net"
 
@@ -62,7 +62,7 @@ def test_rebuilt_sample_gives_the_graph_gradient_when_weights_are_unchanged(
         learner = _learner(cfg, ngransac=estimator == "ngransac")
         samples, tasks = learner.sample([pair], [0], graph=graph)
         assert (samples[0].replay is None) == graph
-        results = InProcessBlackBox(cfg.estimator).run(tasks)
+        results = InProcessPool(cfg.estimator).run(tasks)
         # Distinct losses: random weights fail every run at the same maximal loss,
         # which would leave every advantage (and gradient) zero.
         results = [dc.replace(r, loss=float(i)) for i, r in enumerate(results)]

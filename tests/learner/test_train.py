@@ -15,24 +15,9 @@ from common.config import load_config
 from learner import train
 from learner.cli import main as cli_main
 from tests.conftest import SHARED
+from tests.helpers.configs import FAST
 
 ROOT = Path(__file__).resolve().parents[2]
-
-# Small and fast: random SuperPoint at 64x96, few key points, PoseLib's RANSAC.
-FAST = [
-    "model.backbone=superpoint",
-    "data.image_height=64",
-    "data.image_width=96",
-    "data.synthetic_pairs=6",
-    "data.synthetic_val_pairs=2",
-    "sampling.num_keypoints=150",
-    "estimator.name=poselib",
-    "train.lr_features=1e-3",
-    "train.checkpoint_every=2",
-    "train.val_every=0",
-    "train.workers=0",
-    "train.batch_size=1",
-]
 
 
 def _config(tmp_path: Path, *extra: str, name: str = "run"):
@@ -152,7 +137,7 @@ def test_cli_errors_and_help(tmp_path, capsys):
     assert e.value.code == 2
     assert "config.yaml" in capsys.readouterr().err
     out = subprocess.run(
-        [sys.executable, "-m", "learner.train", "--help"],
+        [sys.executable, "-m", "learner", "train", "--help"],
         cwd=ROOT,
         capture_output=True,
         text=True,

@@ -18,7 +18,8 @@ from common.evaluation import (
 )
 from common.models.ngransac import NGRansacNet, load_ngransac
 from common.models.registry import build_backbone
-from rollout.evaluator import ValidationWorker, broadcast_state, flat_metrics
+from learner.metrics import flat_metrics
+from rollout.evaluator import ValidationWorker, broadcast_state
 
 WEIGHTS = Path(__file__).resolve().parents[2] / ".." / "shared" / "weights"
 PUBLIC_NET = WEIGHTS / "ngransac_weights_e2e_E_rs_r0.80_.net"

@@ -12,13 +12,13 @@ import pycolmap
 import pytest
 
 from common.data import BadInputError, ColmapDataset, PairBounds
-from tests.common.data.colmap_files import (
+from tests.helpers.colmap_files import (
     tiny_scene,
     write_binary,
     write_images,
     write_text,
 )
-from tests.common.data.sift_check import check_pair
+from tests.helpers.sift_check import check_pair
 
 ROOM = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "train" / "room"
 # The pairs the data README checked, with eR 0.24, 0.09, 0.43, 0.16, 0.13 degrees.

@@ -11,7 +11,7 @@ import pytest
 
 from common.data import BadInputError
 from common.data.colmap_model import CAMERA_MODELS, find_model, read_model
-from tests.common.data.colmap_files import tiny_scene, write_binary, write_text
+from tests.helpers.colmap_files import tiny_scene, write_binary, write_text
 
 ROOM = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "train" / "room"
 

@@ -12,7 +12,7 @@ import pytest
 
 from common.data import BadInputError, NerfDataset, PairBounds
 from common.data.io import read_image, resize_pair
-from tests.common.data.sift_check import check_pair
+from tests.helpers.sift_check import check_pair
 
 FOX = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "train" / "fox"
 MISSING = (

@@ -8,7 +8,7 @@ import numpy as np
 
 from common.data import PairsDataset
 from common.geometry import nearest_rotation
-from tests.common.data.sift_check import check_pair
+from tests.helpers.sift_check import check_pair
 
 ROOT = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "tum_fr3_office"
 

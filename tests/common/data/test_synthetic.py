@@ -7,7 +7,7 @@ import numpy as np
 
 from common.data import SyntheticDataset, render_pair
 from common.data.synthetic import REPETITIVE
-from tests.common.data.sift_check import check_pair
+from tests.helpers.sift_check import check_pair
 
 H, W = 240, 320
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from common.data import YiDataset
-from tests.common.data.sift_check import check_pair, fundamental, sampson_px
+from tests.helpers.sift_check import check_pair, fundamental, sampson_px
 
 ROOT = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "reichstag"
 SCENE = ROOT / "test"

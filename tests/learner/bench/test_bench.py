@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from common.geometry import essential_from_pose
-from learner.bench import BenchConfig, actor_counts, resolve
-from learner.bench_parts import stats_ms, synthetic_correspondences
+from learner.bench.bench import BenchConfig, actor_counts, resolve
+from learner.bench.parts import stats_ms, synthetic_correspondences
 from learner.cli import main as cli_main
 
 # Seconds, not minutes: random SuperPoint at 64x96, PoseLib's RANSAC, one repeat.

@@ -16,8 +16,8 @@ import pytest
 from common.data.io import read_image, resize_pair
 from common.homography import generate_sequence, write_sequence
 from learner.cli import main as cli_main
+from tests.conftest import SHARED
 
-SHARED = Path(__file__).resolve().parents[3] / "shared"
 IMAGES = SHARED / "data/reichstag/test/images"
 DISK = SHARED / "weights/disk_depth.pth"
 

@@ -2,7 +2,8 @@
 independent implementation of the protocol's AUCs and means.
 
 :func:`check_results` also serves as a script for a full run:
-``python -c "from tests.learner.test_evaluate import check_results as c; c('r.json')"``.
+``python -c "from tests.learner.eval.test_pose import check_results; check_results(P)"``
+with P the path of results.json.
 """
 
 from __future__ import annotations
@@ -15,20 +16,10 @@ from pathlib import Path
 import cv2
 import pytest
 
-from learner.evaluate import (
-    DataSpec,
-    EvalConfig,
-    add_arguments,
-    config_from_args,
-    detect_format,
-    main,
-    open_dataset,
-    parse_data,
-    parse_methods,
-    run,
-)
+from common.eval_spec import EvalConfig
+from learner.eval.pose import add_arguments, config_from_args, main, run
+from tests.conftest import SHARED
 
-SHARED = Path(__file__).resolve().parents[3] / "shared"
 REICHSTAG = SHARED / "data/reichstag/test"
 TUM = SHARED / "data/tum_fr3_office"
 DISK = SHARED / "weights/disk_depth.pth"
@@ -101,52 +92,6 @@ def check_results(path, tol_yi=1e-12, tol_exact=1e-3) -> float:
                 expected = sum(s["auc"][T] for s in group) / len(group)
                 assert math.isclose(mean["auc"][T], expected, abs_tol=1e-12)
     return worst
-
-
-def test_parse_methods_labels_and_errors():
-    specs = parse_methods(("disk:/a/init.pth", "disk:/b/final.pth", "rootsift"), None)
-    assert [s.label for s in specs] == ["disk:init", "disk:final", "rootsift"]
-    assert specs[0].weights == "/a/init.pth" and specs[2].weights is None
-    assert [s.label for s in parse_methods(("rootsift", "rootsift"), None)] == [
-        "rootsift",
-        "rootsift#2",
-    ]
-    assert parse_methods(("disk",), "/w.pth")[0].weights == "/w.pth"
-    with pytest.raises(ValueError, match="unknown features 'sift'"):
-        parse_methods(("sift",), None)
-    with pytest.raises(ValueError, match="single --features"):
-        parse_methods(("disk", "rootsift"), "/w.pth")
-    with pytest.raises(ValueError, match="rootsift takes no weights"):
-        parse_methods(("rootsift:/x.pth",), None)
-    with pytest.raises(ValueError, match="at least one"):
-        parse_methods((), None)
-
-
-def test_parse_data_and_layout(tmp_path):
-    assert parse_data("outdoor:/x/y") == parse_data("outdoor:/x/y")
-    assert parse_data("indoor:/x").kind == "indoor"
-    assert parse_data("/x").kind == "" and parse_data("/x").path == "/x"
-    assert parse_data("/x").format is None
-    spec = parse_data("indoor:colmap:/a:b")
-    assert (spec.kind, spec.format, spec.path) == ("indoor", "colmap", "/a:b")
-    assert parse_data("nerf:/f") == DataSpec("", "/f", "nerf")
-    assert parse_data("synthetic:/f").path == "synthetic:/f"  # not a folder format
-    with pytest.raises(ValueError, match="empty path"):
-        parse_data("outdoor:colmap:")
-    assert detect_format(REICHSTAG) == "yi"
-    assert detect_format(TUM) == "pairs"
-    with pytest.raises(ValueError, match=str(tmp_path)):
-        detect_format(tmp_path)
-
-
-def test_open_dataset_takes_the_format_prefix():
-    room = SHARED / "data/train/room"
-    cfg = EvalConfig(data=(f"indoor:colmap:{room}",), max_image_dim=320)
-    ds = open_dataset(parse_data(cfg.data[0]), cfg)
-    assert ds.scene == "room" and len(ds) == 239
-    assert max(ds[0].image0.shape[:2]) == 320
-    with pytest.raises(ValueError, match="transforms.json: field file"):
-        open_dataset(parse_data(f"nerf:{room}"), cfg)
 
 
 def _args(*argv) -> argparse.Namespace:

@@ -24,9 +24,9 @@ from common.data.io import read_image, resize_pair
 from common.detection import detect
 from common.models.registry import build_backbone
 from learner.cli import main as cli_main
-from learner.eval_sfm import SfmEvalConfig, image_list
+from learner.eval.sfm import SfmEvalConfig, image_list
+from tests.conftest import SHARED
 
-SHARED = Path(__file__).resolve().parents[3] / "shared"
 SCENE = SHARED / "data/reichstag/test"
 IMAGES = SCENE / "images"
 DISK = SHARED / "weights/disk_depth.pth"

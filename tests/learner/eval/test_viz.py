@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import cv2
 import pytest
 import torch
 
-from learner.viz import VizConfig, add_arguments, config_from_args, main
+from learner.eval.viz import VizConfig, add_arguments, config_from_args, main
+from tests.conftest import SHARED
 
-SHARED = Path(__file__).resolve().parents[3] / "shared"
 TUM = SHARED / "data/tum_fr3_office"
 DISK = SHARED / "weights/disk_depth.pth"
 

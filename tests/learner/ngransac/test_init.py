@@ -20,13 +20,11 @@ from common.data import SyntheticDataset
 from common.geometry import essential_from_pose, normalize_points, sampson_error_sq
 from common.models.ngransac import NGRansacNet, load_ngransac, ngransac_inputs
 from common.rootsift import ratio_match, sift_features
-from learner import ngransac_init
 from learner.cli import main as cli_main
-from learner.ngransac_init import NGRansacInitConfig
+from learner.ngransac import init as ngransac_init
+from learner.ngransac.config import NGRansacInitConfig
+from tests.conftest import DISK_WEIGHTS
 
-DISK_WEIGHTS = (
-    Path(__file__).resolve().parents[2] / ".." / "shared" / "weights" / "disk_depth.pth"
-)
 THR = 1e-3
 H, W = 120, 160
 

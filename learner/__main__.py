@@ -1,0 +1,5 @@
+"""``python -m learner CMD ...`` is ``rfp CMD ...``."""
+
+from learner.cli import entry
+
+raise SystemExit(entry())

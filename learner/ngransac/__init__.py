@@ -1,0 +1,2 @@
+"""NG-RANSAC's initialisation training (``rfp ngransac-init``): its configuration,
+its correspondence sources and the stage."""
