@@ -15,6 +15,7 @@ import importlib
 import sys
 
 from common.config import ConfigError
+from common.errors import RunStopped
 
 #: Sub-command -> (stage module, one line of help, what its output path is).
 COMMANDS: dict[str, tuple[str, str, str]] = {
@@ -109,6 +110,9 @@ def main(argv: list[str] | None = None):
     except (ConfigError, FileNotFoundError, FileExistsError, ValueError) as e:
         print(f"rfp {args.command}: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
+    except RunStopped as e:
+        print(f"rfp {args.command}: stopped: {e}", file=sys.stderr)
+        raise SystemExit(3) from None
 
 
 def entry() -> int:

@@ -32,6 +32,9 @@ class PairStream:
         self.cursor = cursor
         self.skipped = 0
         self.skip_reasons: list[str] = []
+        #: Each bad pair met, as its error message (file, line, field, reason),
+        #: with the times it was skipped (once per epoch): the run's summary.
+        self.bad: dict[str, int] = {}
 
     def _index(self, position: int) -> int:
         n = len(self.dataset)
@@ -53,6 +56,7 @@ class PairStream:
                 # A bad pair costs that pair only: count it, say why, keep training.
                 self.skipped += 1
                 self.skip_reasons.append(str(e))
+                self.bad[str(e)] = self.bad.get(str(e), 0) + 1
                 misses += 1
                 if misses >= len(self.dataset):
                     raise ValueError(

@@ -6,12 +6,19 @@ Run directory layout::
     RUN_DIR/metrics.jsonl        one JSON line per logged step
     RUN_DIR/checkpoints/last.pt  models, optimisers, step, RNG states (atomic)
     RUN_DIR/weights/             the trained weights in their input formats
+    RUN_DIR/summary.json         steps, bad pairs skipped (each with its reason),
+                                 actor restarts, validation gaps
+
+A run that cannot go on (a lost node, a checkpoint that cannot be written) stops
+with :class:`common.errors.RunStopped`, naming the last checkpoint that
+``--resume`` continues from.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -29,11 +36,13 @@ from common.config import (
     save_config,
 )
 from common.data import build_dataset
+from common.errors import RunStopped
 from common.models.ngransac import NGRansacNet, load_ngransac, save_ngransac
 from common.models.registry import build_backbone, export_backbone
 from common.system import flush_denormals, resolve_device
 from learner.checkpoint import (
     CHECKPOINT,
+    CheckpointError,
     load_checkpoint,
     save_checkpoint,
     truncate_metrics,
@@ -80,7 +89,7 @@ def main(
         raise FileExistsError(
             f"{run_dir} already holds a run; pass --resume {run_dir} to continue it"
         )
-    run_dir.mkdir(parents=True, exist_ok=True)
+    writable_run_dir(run_dir)
     save_config(config, run_dir / "config.yaml")
     tc = config.train
     torch.manual_seed(tc.seed)
@@ -92,26 +101,100 @@ def main(
     learner = Learner(config, model, device, ngransac=build_ngransac(config))
     stream = PairStream(build_dataset(config.data, "train"), tc.seed)
     metrics_path = run_dir / "metrics.jsonl"
+    saved = {"step": None}  # the step of the last checkpoint written or loaded
     if resume:
-        load_checkpoint(run_dir, learner, stream, device)
+        load_checkpoint(run_dir, learner, stream, device, config)
         truncate_metrics(metrics_path, learner.step)
+        saved["step"] = learner.step
         print(f"resumed {run_dir} at step {learner.step}")
 
     dashboard = Dashboard(config, run_dir)
-    runtime = Runtime(config, blackbox)
+    summary: dict = {}
     try:
-        with flush_denormals():
-            _loop(config, learner, stream, runtime, run_dir, metrics_path, dashboard)
+        runtime = Runtime(config, blackbox)
+        try:
+            with flush_denormals():
+                _loop(
+                    config,
+                    learner,
+                    stream,
+                    runtime,
+                    run_dir,
+                    metrics_path,
+                    dashboard,
+                    saved,
+                )
+        finally:
+            summary = run_summary(learner, stream, runtime)
+            runtime.close()
+    except RunStopped as e:
+        where = (
+            f"the checkpoint of step {saved['step']} ({run_dir / CHECKPOINT}) is "
+            f"intact: rfp train --resume {run_dir} continues from it"
+            if saved["step"] is not None
+            else "no checkpoint was written yet: start the run again"
+        )
+        raise RunStopped(f"{e}\nstopped at step {learner.step}; {where}") from e
     finally:
-        runtime.close()
         dashboard.close()
+    write_summary(run_dir, summary)
     export_backbone(learner.model, run_dir / "weights" / f"{config.model.backbone}.pth")
     if learner.ngransac is not None:
         save_ngransac(learner.ngransac, run_dir / "weights" / "ngransac.net")
     return run_dir
 
 
-def _loop(config, learner, stream, runtime, run_dir, metrics_path, dashboard) -> None:
+def writable_run_dir(run_dir: Path) -> None:
+    """Create ``run_dir`` and write a file in it, or fail naming it: before the
+    model is built or Ray starts, not at the first checkpoint."""
+    probe = run_dir / f".write-test-{os.getpid()}"
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise RunStopped(
+            f"run directory {run_dir}: cannot write there ({e.strerror or e}); "
+            "give --run-dir a writable folder"
+        ) from None
+
+
+def run_summary(learner, stream, runtime) -> dict:
+    """What a run met besides its numbers: bad pairs (each error once, with how
+    often it was skipped), actor restarts and OOM kills, validation gaps."""
+    stats = getattr(runtime.blackbox, "stats", None)
+    lost = getattr(runtime.validator, "lost", None) or []
+    return {
+        "steps": learner.step,
+        "skipped_pairs": stream.skipped,
+        "bad_pairs": [{"error": k, "times": v} for k, v in stream.bad.items()],
+        "actor_restarts": getattr(stats, "restarts", 0),
+        "resubmitted_runs": getattr(stats, "resubmitted", 0),
+        "oom_kills": getattr(stats, "oom_kills", 0),
+        "validation_gaps": list(lost),
+    }
+
+
+def write_summary(run_dir: Path, summary: dict) -> None:
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    if summary["bad_pairs"]:
+        print(
+            f"skipped {summary['skipped_pairs']} bad pair(s), "
+            f"{len(summary['bad_pairs'])} distinct:",
+            file=sys.stderr,
+        )
+        for bad in summary["bad_pairs"]:
+            print(f"  {bad['error']} (x{bad['times']})", file=sys.stderr)
+    for gap in summary["validation_gaps"]:
+        print(
+            f"validation of policy version {gap['version']} lost: {gap['reason']}",
+            file=sys.stderr,
+        )
+
+
+def _loop(
+    config, learner, stream, runtime, run_dir, metrics_path, dashboard, saved
+) -> None:
     tc = config.train
     bar = tqdm(
         total=tc.iterations,
@@ -168,7 +251,13 @@ def _loop(config, learner, stream, runtime, run_dir, metrics_path, dashboard) ->
                 write(step, metrics)
             media.on_step(step, learner.model, learner.ngransac)
             if step % tc.checkpoint_every == 0 or step == tc.iterations:
-                save_checkpoint(learner, stream, config, run_dir)
+                try:
+                    save_checkpoint(learner, stream, config, run_dir)
+                except CheckpointError as e:
+                    raise RunStopped(
+                        f"{e}; free space or fix the folder's permissions"
+                    ) from e
+                saved["step"] = step
             if validator is not None and (
                 step % tc.val_every == 0 or step == tc.iterations
             ):
