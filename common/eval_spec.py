@@ -64,6 +64,10 @@ class EvalConfig:
     """Pairs of a synthetic data entry."""
     progress: bool = True
     """Show a progress bar over pairs."""
+    skip_bad: bool = False
+    """Bad entries in the data (every one is reported before anything is
+    evaluated): stop (False) or evaluate the rest and record the skipped entries
+    in results.json and the table (True)."""
     wandb: str = "disabled"
     """Also log to wandb (online, offline, auto or disabled): the results table, the
     cumulative error curves and match pictures."""

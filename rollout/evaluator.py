@@ -13,6 +13,7 @@ seeds: guided by the broadcast network (``eval/...``) and with uniform sampling
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -144,6 +145,7 @@ class InlineValidator:
     def __init__(self, config: Config) -> None:
         self.worker = ValidationWorker(config)
         self.done: list[dict] = []
+        self.lost: list[dict] = []  # in-process, nothing is ever lost
 
     def submit(self, state: dict, version: int) -> None:
         self.done.append(self.worker.evaluate(state, version))
@@ -186,9 +188,15 @@ class PairEvaluator:
         if cfg.estimator == "ngransac":
             self.guidance = load_ngransac(cfg.ngransac_weights).to(device).eval()
         self.datasets = []
-        for text in cfg.data:
+        #: Folders that could not be opened (their listing is bad): index -> error.
+        self.open_errors: dict[int, BadInputError] = {}
+        for d, text in enumerate(cfg.data):
             spec = parse_data(text)
-            ds = open_dataset(spec, cfg)
+            try:
+                ds = open_dataset(spec, cfg)
+            except BadInputError as e:
+                self.open_errors[d] = e
+                ds = _Unreadable(spec.path)
             n = len(ds) if cfg.max_pairs is None else min(len(ds), cfg.max_pairs)
             self.datasets.append((spec, ds, n))
         self.seed = cfg.seed
@@ -200,6 +208,26 @@ class PairEvaluator:
             for i in range(n):
                 out.append((d, i, index))
                 index += 1
+        return out
+
+    def bad_entries(self) -> list[dict]:
+        """Every bad entry of every folder, found by reading each pair once before
+        anything is evaluated: ``{"data", "pair", "name", "file", "line",
+        "field", "reason"}`` (``pair`` None for a folder that cannot be opened or
+        a frame its reader dropped)."""
+        out = []
+        for d, (spec, ds, n) in enumerate(self.datasets):
+            if d in self.open_errors:
+                out.append(_entry(spec.path, None, None, self.open_errors[d]))
+                continue
+            for name, error in getattr(ds, "bad_frames", {}).items():
+                out.append(_entry(spec.path, None, f"frame {name}", error))
+            for i in range(n):
+                try:
+                    ds[i]
+                except BadInputError as e:
+                    name = ds.pair_name(i) if hasattr(ds, "pair_name") else str(i)
+                    out.append(_entry(spec.path, i, name, e))
         return out
 
     def evaluate(self, d: int, i: int, index: int) -> dict[str, dict]:
@@ -214,3 +242,25 @@ class PairEvaluator:
                 )
                 for m in self.methods
             }
+
+
+class _Unreadable:
+    """The empty dataset of a folder whose listing is bad (reported, not read)."""
+
+    def __init__(self, path: str) -> None:
+        self.scene = Path(path).resolve().name
+
+    def __len__(self) -> int:
+        return 0
+
+
+def _entry(data: str, pair: int | None, name: str | None, e: BadInputError) -> dict:
+    return {
+        "data": data,
+        "pair": pair,
+        "name": name,
+        "file": e.file,
+        "line": e.line,
+        "field": e.field,
+        "reason": e.reason,
+    }

@@ -18,6 +18,7 @@ results.json::
                                                       "gt_inlier_ratio"}}},
                          "mean": {"outdoor": ..., "indoor": ..., "all": ...},
                          "pairs": {SCENE: [per-pair records]}}},
+     "skipped": [{"data", "pair", "name", "file", "line", "field", "reason"}],
      # with exactly one method, its "scenes", "mean" and "pairs" also at top level
      "scenes": ..., "mean": ..., "pairs": ...}
 
@@ -28,6 +29,7 @@ Means are over scenes (each scene weighs the same); a kind without scenes has
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import asdict
 from pathlib import Path
 
@@ -41,8 +43,10 @@ from learner.dashboard import MODES, log_eval_results, resolve_mode
 from learner.dashboard_media import eval_match_pictures
 from learner.eval.report import (
     add_feature_arguments,
+    bad_input_report,
     error_panels,
     markdown_table,
+    skipped_table,
     summarise,
     write_report,
 )
@@ -56,7 +60,19 @@ def run(cfg: EvalConfig) -> dict:
     evaluator = PairEvaluator(cfg)
     specs, methods, datasets = evaluator.specs, evaluator.methods, evaluator.datasets
     scene_names = _unique([ds.scene for _, ds, _ in datasets])
-    items = evaluator.items()
+    # The whole data checked first: every bad entry reported at once.
+    bad = evaluator.bad_entries()
+    if bad and not cfg.skip_bad:
+        raise BadDataError(bad)
+    if bad:
+        print(
+            f"skipping {len(bad)} bad entries (--skip-bad):\n" + bad_input_report(bad),
+            file=sys.stderr,
+        )
+    spoilt = {(b["data"], b["pair"]) for b in bad}
+    items = [
+        it for it in evaluator.items() if (datasets[it[0]][0].path, it[1]) not in spoilt
+    ]
     bar = tqdm(total=len(items), unit="pair", disable=not cfg.progress)
     per_pair = evaluate_pairs(cfg, evaluator, items, on_done=lambda: bar.update(1))
     bar.close()
@@ -69,7 +85,7 @@ def run(cfg: EvalConfig) -> dict:
         scene: spec.kind
         for (spec, _, _), scene in zip(datasets, scene_names, strict=True)
     }
-    out: dict = {"config": asdict(cfg), "methods": {}}
+    out: dict = {"config": asdict(cfg), "methods": {}, "skipped": bad}
     for s, m in zip(specs, methods, strict=True):
         out["methods"][m.label] = summarise(records[m.label], kinds)
         out["methods"][m.label].update(
@@ -79,6 +95,17 @@ def run(cfg: EvalConfig) -> dict:
         only = out["methods"][methods[0].label]
         out.update(scenes=only["scenes"], mean=only["mean"], pairs=only["pairs"])
     return out
+
+
+class BadDataError(ValueError):
+    """Bad entries in the data of ``rfp eval``, all of them (``entries``)."""
+
+    def __init__(self, entries: list[dict]) -> None:
+        self.entries = entries
+        super().__init__(
+            f"{len(entries)} bad entries in the data; nothing was evaluated "
+            "(--skip-bad evaluates the rest):\n" + bad_input_report(entries)
+        )
 
 
 def _unique(names: list[str]) -> list[str]:
@@ -97,7 +124,9 @@ def main(cfg: EvalConfig) -> Path:
     wandb_mode = resolve_mode(cfg.wandb)  # before the evaluation: fail fast
     results = run(cfg)
     path = Path(cfg.output)
-    write_report(path, results, markdown_table(results))
+    write_report(
+        path, results, markdown_table(results) + skipped_table(results["skipped"])
+    )
     save_png(
         path.with_suffix(".png"),
         plot_cumulative_errors({}, panels=error_panels(results)),
@@ -152,6 +181,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--workers", type=int, default=0, help=docs["workers"])
     a("--synthetic-pairs", type=int, default=16, help=docs["synthetic_pairs"])
     a("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    a("--skip-bad", action="store_true", help=docs["skip_bad"])
     a("--wandb", choices=MODES, default="disabled", help=docs["wandb"])
 
 

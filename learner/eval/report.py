@@ -109,3 +109,36 @@ def _json_default(x):
     if isinstance(x, np.ndarray):
         return x.tolist()
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def bad_input_report(bad: list[dict]) -> str:
+    """Every bad data entry, one line each: ``FILE[:LINE]: field FIELD: REASON``
+    and the pair (or frame) it spoils."""
+    lines = []
+    for b in bad:
+        where = b["file"] if b["line"] is None else f"{b['file']}:{b['line']}"
+        what = f" (pair {b['pair']} {b['name']})" if b["pair"] is not None else ""
+        if b["pair"] is None and b["name"]:
+            what = f" ({b['name']})"
+        elif b["pair"] is None:
+            what = " (the whole folder)"
+        lines.append(f"{where}: field {b['field']}: {b['reason']}{what}")
+    return "\n".join(lines)
+
+
+def skipped_table(bad: list[dict]) -> str:
+    """The markdown section of the skipped entries (empty when there are none)."""
+    if not bad:
+        return ""
+    rows = ["", f"Skipped {len(bad)} bad entries (--skip-bad):", ""]
+    rows += ["| Data | Pair | File | Line | Field | Reason |", "|" + "---|" * 6]
+    for b in bad:
+        pair = "" if b["pair"] is None else f"{b['pair']} {b['name']}"
+        if b["pair"] is None and b["name"]:
+            pair = b["name"]
+        line = "" if b["line"] is None else b["line"]
+        rows.append(
+            f"| {b['data']} | {pair} | {b['file']} | {line} | {b['field']} "
+            f"| {b['reason']} |"
+        )
+    return "\n".join(rows) + "\n"
