@@ -133,6 +133,14 @@ class TrainConfig:
     ray_address: str | None = None
     """Ray cluster to attach to; None: RAY_ADDRESS if set (ray job submit), else a
     local instance on 127.0.0.1; ``local`` forces the local instance."""
+    rollout_resource: str | None = None
+    """A custom Ray resource each rollout actor takes one unit of (nodes started
+    with ``ray start --resources '{"rollout": 4}'``): the actors run only on the
+    nodes that offer it; None: on any node with a free CPU."""
+    node_timeout_s: float = 300.0
+    """How long a step waits for rollout actors that the cluster cannot place (their
+    node is gone and no other offers their resources) before the run stops with a
+    message; ``--resume`` continues from the last checkpoint."""
 
 
 @dataclass(frozen=True)

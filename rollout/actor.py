@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import secrets
 import shutil
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -21,7 +22,8 @@ import numpy as np
 import ray
 import torch
 
-from common.config import Config, EstimatorConfig
+from common.config import Config, ConfigError, EstimatorConfig
+from common.errors import RunStopped
 from common.eval_spec import EvalConfig
 from common.system import SINGLE_THREAD_ENV, peak_rss_mb
 from common.types import RolloutResult, RolloutTask
@@ -176,6 +178,39 @@ def start_ray(address: str | None, num_cpus: int) -> bool:
     return True
 
 
+#: Memory one actor process is counted with, MB, when a run checks that the
+#: cluster can hold its actors: the tests' SuperPoint runs measured a rollout
+#: actor's peak RSS at 364 MB and the evaluator's at 458 MB
+#: (``system/*_peak_rss_mb_max``). The check catches a run asking for several
+#: times what the cluster has, not a few per cent.
+ACTOR_MB = 400
+
+
+def check_resources(workers: int, evaluator: bool, resource: str | None) -> None:
+    """A clear error at the start, instead of actors that never start, when the
+    Ray instance or cluster cannot hold ``workers`` rollout actors (and the
+    evaluator): CPUs, the custom ``resource``, memory."""
+    need = {"CPU": float(workers + evaluator)}
+    if resource:
+        need[resource] = float(workers)
+    have = ray.cluster_resources()
+    actors = f"{workers} rollout actors" + (" + 1 evaluator" if evaluator else "")
+    lack = shortfall(need)
+    if lack:
+        raise ConfigError(
+            f"train.workers={workers} needs {actors}, but the Ray cluster lacks "
+            f"{lack}: lower train.workers or add nodes"
+        )
+    need_mb = (workers + evaluator) * ACTOR_MB
+    have_mb = have.get("memory", 0.0) / 2**20
+    if have_mb and need_mb > have_mb:
+        raise ConfigError(
+            f"train.workers={workers}: {actors} need about {need_mb / 1024:.1f} GiB "
+            f"({ACTOR_MB} MB each) but the Ray cluster offers "
+            f"{have_mb / 1024:.1f} GiB of memory: lower train.workers"
+        )
+
+
 def free_cpus() -> float | None:
     """Logical CPUs free in the Ray instance this process is connected to; None
     when it is connected to none."""
@@ -240,25 +275,46 @@ def _reset_token_cache() -> None:
 
 class AsyncValidator:
     """Sends broadcast weights to an :class:`EvaluatorActor` and collects results
-    when they are ready, without blocking the learner."""
+    when they are ready, without blocking the learner.
+
+    Ray restarts a killed evaluator and re-runs its calls; should a call still
+    fail (Ray gave up on it), it is sent once more, and a second failure is
+    reported as a gap (``lost``: version and reason) instead of stopping training.
+    """
 
     def __init__(self, config: Config) -> None:
         self.actor = EvaluatorActor.remote(config)
-        self.pending: list = []
+        self.pending: dict = {}  # ref -> (state ref, version, tries)
+        self.lost: list[dict] = []
 
     def submit(self, state: dict, version: int) -> None:
         # ray.put once: the actor (and any other consumer) reads the same object.
         ref = ray.put(state)
-        self.pending.append(self.actor.evaluate.remote(ref, version))
+        self.pending[self.actor.evaluate.remote(ref, version)] = (ref, version, 1)
 
     def poll(self, wait: bool = False) -> list[dict]:
-        if not self.pending:
-            return []
-        timeout = None if wait else 0
-        ready, self.pending = ray.wait(
-            self.pending, num_returns=len(self.pending), timeout=timeout
-        )
-        return ray.get(ready)
+        out = []
+        while self.pending:
+            timeout = None if wait else 0
+            ready, _ = ray.wait(
+                list(self.pending), num_returns=len(self.pending), timeout=timeout
+            )
+            if not ready:
+                break
+            for ref in ready:
+                state, version, tries = self.pending.pop(ref)
+                try:
+                    out.append(ray.get(ref))
+                except ray.exceptions.RayError as e:
+                    if tries < 2:
+                        call = self.actor.evaluate.remote(state, version)
+                        self.pending[call] = (state, version, tries + 1)
+                    else:
+                        reason = f"{type(e).__name__}: {str(e).splitlines()[0]}"
+                        self.lost.append({"version": version, "reason": reason})
+            if not wait:
+                break
+        return out
 
     def info(self) -> dict[str, float]:
         return ray.get(self.actor.info.remote())
@@ -275,11 +331,76 @@ def split_chunks(n: int, parts: int) -> list[tuple[int, int]]:
     ]
 
 
+#: Seconds a wait for actors lasts before the pool checks whether the cluster can
+#: still place them (a chunk of runs takes well under this).
+POLL_S = 5.0
+
+
+def shortfall(demand: dict[str, float]) -> str | None:
+    """What the live nodes of the cluster lack, in total, for ``demand``
+    (resource -> amount), in words; None when they have it all."""
+    have = ray.cluster_resources()
+    lack = [
+        f"{name} {need:g} (the cluster has {have.get(name, 0.0):g})"
+        for name, need in demand.items()
+        if have.get(name, 0.0) < need
+    ]
+    return ", ".join(lack) or None
+
+
+class Stall:
+    """Time since a wait stopped making progress while the cluster could not place
+    the actors waited for; past ``timeout_s`` the run stops (:class:`RunStopped`).
+
+    Ray keeps the calls of an actor whose node died and re-creates the actor as
+    soon as some node offers its resources: a node that comes back in time costs
+    the wait only, and the results are the ones an undisturbed run gets.
+    """
+
+    def __init__(self, demand: dict[str, float], timeout_s: float, what: str):
+        self.demand, self.timeout_s, self.what = demand, timeout_s, what
+        self.since: float | None = None
+        self.waited_s = 0.0
+
+    def check(self) -> None:
+        lack = shortfall(self.demand)
+        now = time.monotonic()
+        if lack is None:
+            self.since = None  # slow, not stuck: every actor can be placed
+            return
+        if self.since is None:
+            self.since = now
+            print(
+                f"rollout: {self.what} wait for actors the cluster cannot place: "
+                f"it lacks {lack} (a node lost?); waiting up to "
+                f"{self.timeout_s:g} s for it to come back",
+                file=sys.stderr,
+                flush=True,
+            )
+            return
+        self.waited_s = now - self.since
+        if self.waited_s > self.timeout_s:
+            raise RunStopped(
+                f"the rollout actors are lost and the Ray cluster cannot re-create "
+                f"them: it lacks {lack} for {self.waited_s:.0f} s "
+                f"(train.node_timeout_s={self.timeout_s:g}); their node is gone. "
+                "Start a node that offers these resources, then resume the run"
+            )
+
+    def reset(self) -> None:
+        self.since = None
+
+
 @dataclass
 class PoolStats:
     calls: int = 0
     restarts: int = 0
     resubmitted: int = 0
+    #: Calls that Ray's memory monitor killed (also counted in ``restarts``).
+    oom_kills: int = 0
+    #: Results received, and tasks dispatched, over every gather so far.
+    returned: int = 0
+    dispatched: int = 0
     #: Busy seconds of each actor in the last :meth:`RolloutPool.gather`.
     busy_s: list[float] = field(default_factory=list)
     #: Busy seconds of each actor over every gather so far (a training step has
@@ -293,21 +414,32 @@ class RolloutPool:
     :meth:`submit` sends one chunk per actor and returns a handle; :meth:`gather`
     waits with ``ray.wait`` and returns the results in task order. If an actor dies
     for good (Ray gave up on it), its chunk is resubmitted to another actor, so a
-    step never loses runs.
+    step never loses runs. ``resource``: a custom Ray resource each actor takes
+    one unit of (places them on the nodes that offer it). A wait that the cluster
+    cannot end (it lacks the actors' resources: a lost node) stops the run after
+    ``node_timeout_s`` (:class:`Stall`).
     """
 
-    def __init__(self, cfg: EstimatorConfig, num_actors: int) -> None:
+    def __init__(
+        self,
+        cfg: EstimatorConfig,
+        num_actors: int,
+        resource: str | None = None,
+        node_timeout_s: float = 300.0,
+    ) -> None:
         if num_actors < 1:
             raise ValueError("a rollout pool needs at least one actor")
         self.cfg = cfg
+        options: dict = {"runtime_env": {"env_vars": SINGLE_THREAD_ENV}}
+        self.demand = {"CPU": float(num_actors)}
+        if resource:
+            options["resources"] = {resource: 1}
+            self.demand[resource] = float(num_actors)
+        self.stall = Stall(self.demand, node_timeout_s, "a step's")
         self.actors = [
-            RolloutActor.options(runtime_env={"env_vars": SINGLE_THREAD_ENV}).remote(
-                cfg
-            )
-            for _ in range(num_actors)
+            RolloutActor.options(**options).remote(cfg) for _ in range(num_actors)
         ]
-        self.pids = ray.get([a.info.remote() for a in self.actors])
-        self.pids = [int(p["pid"]) for p in self.pids]
+        self.pids = [int(p["pid"]) for p in self._get_all(self.info_refs(), "start")]
         self.stats = PoolStats()
         # First actor of the next dispatch: micro-batches with fewer chunks than
         # actors take turns instead of all queueing on actor 0.
@@ -315,7 +447,21 @@ class RolloutPool:
 
     @classmethod
     def from_config(cls, config: Config) -> RolloutPool:
-        return cls(config.estimator, config.train.workers)
+        tc = config.train
+        return cls(config.estimator, tc.workers, tc.rollout_resource, tc.node_timeout_s)
+
+    def info_refs(self) -> list:
+        return [a.info.remote() for a in self.actors]
+
+    def _get_all(self, refs: list, what: str) -> list:
+        """``ray.get(refs)``, checking the cluster can place the actors meanwhile."""
+        stall = Stall(self.demand, self.stall.timeout_s, f"the pool's {what}:")
+        left = list(refs)
+        while left:
+            _, left = ray.wait(left, num_returns=len(left), timeout=POLL_S)
+            if left:
+                stall.check()
+        return ray.get(refs)
 
     def submit(self, tasks: list[RolloutTask]) -> list:
         """Dispatch ``tasks`` as one chunk per actor; a handle for :meth:`gather`."""
@@ -326,6 +472,7 @@ class RolloutPool:
             ref = self.actors[i].run.remote(tasks[a:b])
             pending.append((ref, i, a, b, tasks[a:b]))
             self.stats.calls += 1
+            self.stats.dispatched += b - a
         return pending
 
     def gather(self, pending: list) -> list[RolloutResult]:
@@ -334,12 +481,25 @@ class RolloutPool:
         out: list[RolloutResult | None] = [None] * n
         busy = [0.0] * len(self.actors)
         todo = {ref: item for ref, *item in pending}
+        self.stall.reset()
         while todo:
-            ready, _ = ray.wait(list(todo), num_returns=1)
+            ready, _ = ray.wait(list(todo), num_returns=1, timeout=POLL_S)
+            if not ready:
+                self.stall.check()
+                continue
+            self.stall.reset()
             ref = ready[0]
             i, a, b, chunk = todo.pop(ref)
             try:
                 pid, dt, results = ray.get(ref)
+            except ray.exceptions.OutOfMemoryError:
+                # Ray's memory monitor killed the worker mid-call: an actor death
+                # like any other, the same runs again once Ray restarted it.
+                self.stats.oom_kills += 1
+                self.stats.restarts += 1
+                self.stats.resubmitted += len(chunk)
+                todo[self.actors[i].run.remote(chunk)] = (i, a, b, chunk)
+                continue
             except (ray.exceptions.RayActorError, ray.exceptions.ActorDiedError):
                 # Ray could not re-run the call (actor gone for good): send the same
                 # runs to the next actor, which is what keeps the step complete.
@@ -353,8 +513,12 @@ class RolloutPool:
                 self.stats.restarts += 1
                 self.stats.resubmitted += len(chunk)
                 self.pids[i] = pid
+            got = [(r.pair_id, r.run_id) for r in results]
+            if got != [(t.pair_id, t.run_id) for t in chunk]:
+                raise RuntimeError(f"actor {i} returned the runs {got} for others")
             busy[i] += dt
             out[a:b] = results
+            self.stats.returned += len(results)
         self.stats.busy_s = busy
         total = self.stats.busy_total_s or [0.0] * len(busy)
         self.stats.busy_total_s = [t + b for t, b in zip(total, busy, strict=True)]
@@ -365,7 +529,7 @@ class RolloutPool:
         return self.gather(self.submit(tasks))
 
     def info(self) -> list[dict[str, float]]:
-        return ray.get([a.info.remote() for a in self.actors])
+        return self._get_all(self.info_refs(), "info")
 
     def close(self) -> None:
         for a in self.actors:

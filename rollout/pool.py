@@ -10,6 +10,7 @@ an in-process run never loads it.
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Callable
 from typing import Protocol
 
@@ -70,25 +71,46 @@ def _attached(tc) -> bool:
 
 class Runtime:
     """Where the black box and the validation run: in-process for ``workers = 0``,
-    else Ray actors (a local instance on 127.0.0.1, or the cluster attached to)."""
+    else Ray actors (a local instance on 127.0.0.1, or the cluster attached to).
+
+    A cluster that cannot hold the actors is an error here, before any actor
+    starts (``rollout.actor.check_resources``), not a run that waits forever.
+    """
 
     def __init__(self, config: Config, blackbox: BlackBox | None = None) -> None:
-        tc = config.train
         self.started_ray = False
         self.validator = None
         self.torch_threads = torch.get_num_threads()
-        if tc.workers > 0:
-            from rollout.actor import start_ray  # Ray only when actors are asked for
+        self.own_blackbox = blackbox is None
+        self.blackbox = blackbox
+        try:
+            self._start(config, blackbox)
+        except BaseException:
+            self.close()
+            raise
 
+    def _start(self, config: Config, blackbox: BlackBox | None) -> None:
+        tc = config.train
+        if tc.workers > 0:
+            from rollout.actor import check_resources, start_ray
+
+            cores = os.cpu_count() or 1
+            if tc.workers > cores and not _attached(tc):
+                print(
+                    f"train.workers={tc.workers} on a machine with {cores} CPUs: "
+                    "the actors share cores (each step takes longer; the results "
+                    "are the same)",
+                    file=sys.stderr,
+                )
             # +1 logical CPU for the evaluator actor, which works only every
             # val_every steps.
             self.started_ray = start_ray(tc.ray_address, num_cpus=tc.workers + 1)
+            check_resources(tc.workers, tc.val_every > 0, tc.rollout_resource)
             if self.started_ray and tc.device != "cuda" and not _attached(tc):
                 # Local instance: the actors share this machine's cores with the
                 # learner; torch's pool collapses when its threads are preempted
                 # (measured by rfp bench), so leave the actors their cores.
                 torch.set_num_threads(max(1, (os.cpu_count() or 1) - tc.workers))
-        self.own_blackbox = blackbox is None
         self.blackbox = blackbox or make_pool(config)
         if tc.val_every > 0:
             if tc.workers > 0:
@@ -101,13 +123,16 @@ class Runtime:
     def close(self) -> None:
         if self.validator is not None:
             self.validator.close()
-        if self.own_blackbox:
+            self.validator = None
+        if self.own_blackbox and self.blackbox is not None:
             self.blackbox.close()
+            self.blackbox = None
         torch.set_num_threads(self.torch_threads)
         if self.started_ray:
             from rollout.actor import stop_ray
 
             stop_ray()
+            self.started_ray = False
 
 
 def evaluate_pairs(
