@@ -1,0 +1,96 @@
+"""A training driver SIGKILLed at a random point inside a step, then resumed with
+``--resume``: the final weights and every step's metrics are bit-identical to an
+uninterrupted run with the same seed (both runs are subprocesses of the same
+command line, so they run with the same threads and environment)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tests.helpers.chaos import differing_steps
+from tests.helpers.configs import FAST
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+ITERATIONS = 7
+ARGS = [a for kv in FAST for a in ("--set", kv)] + [
+    "--set",
+    "train.checkpoint_every=3",
+    "--iterations",
+    str(ITERATIONS),
+    "--wandb",
+    "disabled",
+]
+
+
+def _train(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "learner", "train", *args],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _steps(run_dir: Path) -> list[dict]:
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return []
+    out = []
+    for ln in path.read_text().splitlines():
+        try:
+            out.append(json.loads(ln))
+        except json.JSONDecodeError:
+            pass  # a line being written
+    return out
+
+
+def test_driver_killed_inside_a_step_resumes_bit_identically(tmp_path):
+    straight = tmp_path / "straight"
+    p = _train(*ARGS, "--run-dir", str(straight))
+    assert p.wait(timeout=600) == 0, p.stderr.read()
+    step_s = float(np.median([r["system/step_time"] for r in _steps(straight)]))
+
+    # Killed after step 4 was logged (the checkpoint is step 3's), at a random
+    # fraction of a step later: inside step 5, or 6 if step 5 was quick.
+    seed = int(time.time())
+    delay = float(np.random.default_rng(seed).uniform(0.05, 0.95)) * step_s
+    killed = tmp_path / "killed"
+    p = _train(*ARGS, "--run-dir", str(killed))
+    deadline = time.time() + 600
+    while len(_steps(killed)) < 4:
+        assert p.poll() is None, p.stderr.read()
+        assert time.time() < deadline
+        time.sleep(0.01)
+    time.sleep(delay)
+    assert p.poll() is None, "the run ended before the kill"
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait(timeout=60)
+    logged = len(_steps(killed))
+    state = torch.load(killed / "checkpoints" / "last.pt", weights_only=True)
+    assert state["learner"]["step"] == 3 and logged < ITERATIONS, (seed, logged)
+    assert not (killed / "weights").exists()
+
+    p = _train("--resume", str(killed), "--wandb", "disabled")
+    assert p.wait(timeout=600) == 0, p.stderr.read()
+    assert [r["step"] for r in _steps(killed)] == list(range(1, ITERATIONS + 1))
+    assert differing_steps(straight, killed) == {}, seed
+    a = torch.load(straight / "weights" / "superpoint.pth", weights_only=True)
+    b = torch.load(killed / "weights" / "superpoint.pth", weights_only=True)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    print(
+        f"killed {delay:.2f} s ({delay / step_s:.0%} of a step) after step 4 "
+        f"(seed {seed}); {logged} steps logged at the kill, resumed from step 3"
+    )
