@@ -28,6 +28,7 @@ from common.eval_spec import EvalConfig
 from common.system import SINGLE_THREAD_ENV, peak_rss_mb
 from common.types import RolloutResult, RolloutTask
 from rollout.evaluator import PairEvaluator, ValidationWorker
+from rollout.resources import check_memory
 from rollout.worker import RolloutWorker
 
 #: Set for a single-node instance: Ray then binds and advertises 127.0.0.1 instead of
@@ -178,14 +179,6 @@ def start_ray(address: str | None, num_cpus: int) -> bool:
     return True
 
 
-#: Memory one actor process is counted with, MB, when a run checks that the
-#: cluster can hold its actors: the tests' SuperPoint runs measured a rollout
-#: actor's peak RSS at 364 MB and the evaluator's at 458 MB
-#: (``system/*_peak_rss_mb_max``). The check catches a run asking for several
-#: times what the cluster has, not a few per cent.
-ACTOR_MB = 400
-
-
 def check_resources(workers: int, evaluator: bool, resource: str | None) -> None:
     """A clear error at the start, instead of actors that never start, when the
     Ray instance or cluster cannot hold ``workers`` rollout actors (and the
@@ -201,14 +194,7 @@ def check_resources(workers: int, evaluator: bool, resource: str | None) -> None
             f"train.workers={workers} needs {actors}, but the Ray cluster lacks "
             f"{lack}: lower train.workers or add nodes"
         )
-    need_mb = (workers + evaluator) * ACTOR_MB
-    have_mb = have.get("memory", 0.0) / 2**20
-    if have_mb and need_mb > have_mb:
-        raise ConfigError(
-            f"train.workers={workers}: {actors} need about {need_mb / 1024:.1f} GiB "
-            f"({ACTOR_MB} MB each) but the Ray cluster offers "
-            f"{have_mb / 1024:.1f} GiB of memory: lower train.workers"
-        )
+    check_memory(workers, evaluator, have.get("memory", 0.0) / 2**20, "the Ray cluster")
 
 
 def free_cpus() -> float | None:

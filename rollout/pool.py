@@ -19,6 +19,7 @@ import torch
 from common.config import Config, EstimatorConfig
 from common.types import RolloutResult, RolloutTask
 from rollout.evaluator import InlineValidator, PairEvaluator
+from rollout.resources import check_memory, machine_mb
 from rollout.worker import RolloutWorker
 
 
@@ -95,13 +96,16 @@ class Runtime:
             from rollout.actor import check_resources, start_ray
 
             cores = os.cpu_count() or 1
-            if tc.workers > cores and not _attached(tc):
-                print(
-                    f"train.workers={tc.workers} on a machine with {cores} CPUs: "
-                    "the actors share cores (each step takes longer; the results "
-                    "are the same)",
-                    file=sys.stderr,
-                )
+            if not _attached(tc):
+                # Before a local instance starts its workers, not after.
+                check_memory(tc.workers, tc.val_every > 0, machine_mb(), "this machine")
+                if tc.workers > cores:
+                    print(
+                        f"train.workers={tc.workers} on a machine with {cores} "
+                        "CPUs: the actors share cores (each step takes longer; "
+                        "the results are the same)",
+                        file=sys.stderr,
+                    )
             # +1 logical CPU for the evaluator actor, which works only every
             # val_every steps.
             self.started_ray = start_ray(tc.ray_address, num_cpus=tc.workers + 1)

@@ -59,8 +59,10 @@ def _steps(run_dir: Path) -> list[dict]:
 
 def test_driver_killed_inside_a_step_resumes_bit_identically(tmp_path):
     straight = tmp_path / "straight"
+    t0 = time.perf_counter()
     p = _train(*ARGS, "--run-dir", str(straight))
     assert p.wait(timeout=600) == 0, p.stderr.read()
+    straight_s = time.perf_counter() - t0
     step_s = float(np.median([r["system/step_time"] for r in _steps(straight)]))
 
     # Killed after step 4 was logged (the checkpoint is step 3's), at a random
@@ -68,6 +70,7 @@ def test_driver_killed_inside_a_step_resumes_bit_identically(tmp_path):
     seed = int(time.time())
     delay = float(np.random.default_rng(seed).uniform(0.05, 0.95)) * step_s
     killed = tmp_path / "killed"
+    t0 = time.perf_counter()
     p = _train(*ARGS, "--run-dir", str(killed))
     deadline = time.time() + 600
     while len(_steps(killed)) < 4:
@@ -85,6 +88,7 @@ def test_driver_killed_inside_a_step_resumes_bit_identically(tmp_path):
 
     p = _train("--resume", str(killed), "--wandb", "disabled")
     assert p.wait(timeout=600) == 0, p.stderr.read()
+    killed_s = time.perf_counter() - t0
     assert [r["step"] for r in _steps(killed)] == list(range(1, ITERATIONS + 1))
     assert differing_steps(straight, killed) == {}, seed
     a = torch.load(straight / "weights" / "superpoint.pth", weights_only=True)
@@ -92,5 +96,6 @@ def test_driver_killed_inside_a_step_resumes_bit_identically(tmp_path):
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     print(
         f"killed {delay:.2f} s ({delay / step_s:.0%} of a step) after step 4 "
-        f"(seed {seed}); {logged} steps logged at the kill, resumed from step 3"
+        f"(seed {seed}); {logged} steps logged at the kill, resumed from step 3; "
+        f"{straight_s:.1f} s straight, {killed_s:.1f} s killed + resumed"
     )
