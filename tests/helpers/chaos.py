@@ -139,15 +139,30 @@ def metric_lines(run_dir: Path) -> tuple[dict[int, dict], dict[int, dict]]:
     return steps, evals
 
 
+#: ``learner/surrogate`` is a sum of advantage x log-probability whose terms are
+#: float32 sums of a few hundred log-densities (about 1e3, an ulp of 1.2e-4) that
+#: nearly cancel: a fresh process may round such a sum one ulp apart (a
+#: resumed run's first step did, by 1.1e-4, with bit-identical losses, gradient
+#: norm and weights). It is compared to this absolute tolerance; every other
+#: number exactly.
+SURROGATE_ATOL = 1e-3
+
+
 def differing_steps(a: Path, b: Path) -> dict[int, list[str]]:
-    """Steps whose (non-varying) metrics are not exactly equal between two runs,
-    with the keys that differ."""
+    """Steps whose (non-varying) metrics are not exactly equal between two runs
+    (``learner/surrogate``: within :data:`SURROGATE_ATOL`), with those keys."""
     sa, _ = metric_lines(a)
     sb, _ = metric_lines(b)
     out = {}
     for s in sorted(set(sa) | set(sb)):
-        x, y = sa.get(s, {}), sb.get(s, {})
-        keys = sorted(k for k in set(x) | set(y) if x.get(k) != y.get(k))
+        x, y = dict(sa.get(s, {})), dict(sb.get(s, {}))
+        keys = []
+        u, v = x.pop("learner/surrogate", None), y.pop("learner/surrogate", None)
+        if (u is None) != (v is None) or (
+            u is not None and abs(u - v) > SURROGATE_ATOL
+        ):
+            keys.append("learner/surrogate")
+        keys += sorted(k for k in set(x) | set(y) if x.get(k) != y.get(k))
         if keys:
             out[s] = keys
     return out
