@@ -6,15 +6,15 @@ and the error for an unknown key show. Unknown keys fail and list the valid ones
 
 from __future__ import annotations
 
-import ast
 import dataclasses
-import inspect
 import io
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any, get_type_hints
 
 import yaml
+
+from common.flags import field_docs, parse_value
 
 
 class ConfigError(ValueError):
@@ -177,36 +177,6 @@ class Config:
     """Run directory; None makes ``runs/<time>``."""
 
 
-def field_docs(cls: type) -> dict[str, str]:
-    """The docstring under each field of a dataclass, read from its source."""
-    try:
-        src = inspect.getsource(cls)
-    except (OSError, TypeError):
-        return {}
-    docs: dict[str, str] = {}
-    body = ast.parse(src).body[0].body
-    for prev, node in zip(body, body[1:], strict=False):
-        if (
-            isinstance(prev, ast.AnnAssign)
-            and isinstance(prev.target, ast.Name)
-            and isinstance(node, ast.Expr)
-            and isinstance(node.value, ast.Constant)
-            and isinstance(node.value.value, str)
-        ):
-            docs[prev.target.id] = node.value.value.strip()
-    return docs
-
-
-def from_namespace(cls: type, args: Any, tuples: tuple[str, ...] = ()) -> Any:
-    """The dataclass ``cls`` from parsed arguments that hold one attribute per
-    field (the stages' ``add_arguments`` make them); the fields in ``tuples``
-    (repeatable flags, parsed as lists) become tuples."""
-    values = {f.name: getattr(args, f.name) for f in fields(cls)}
-    for name in tuples:
-        values[name] = tuple(values[name])
-    return cls(**values)
-
-
 def flat_keys(cls: type = Config, prefix: str = "") -> dict[str, tuple[Any, str]]:
     """All dotted keys of a config class with their default and docstring."""
     out: dict[str, tuple[Any, str]] = {}
@@ -223,38 +193,10 @@ def flat_keys(cls: type = Config, prefix: str = "") -> dict[str, tuple[Any, str]
 
 def _coerce(value: Any, hint: Any, key: str) -> Any:
     """Convert a YAML or command-line value to the field's declared type."""
-    text = str(hint)
-    if value is None:
-        if "None" in text:
-            return None
-        raise ConfigError(f"{key}: null is not allowed (type {text})")
-    if "tuple" in text:
-        if isinstance(value, str):
-            value = [v for v in value.split(",") if v]
-        return tuple(str(v) for v in value)
-    if "bool" in text:
-        if isinstance(value, bool):
-            return value
-        if str(value).lower() in ("1", "true", "yes", "on"):
-            return True
-        if str(value).lower() in ("0", "false", "no", "off"):
-            return False
-        raise ConfigError(f"{key}: expected true/false, got {value!r}")
-    if "int" in text and "float" not in text:
-        try:
-            if isinstance(value, float) and not value.is_integer():
-                raise ValueError
-            return int(value)
-        except (TypeError, ValueError):
-            if "str" in text:
-                return str(value)
-            raise ConfigError(f"{key}: expected an integer, got {value!r}") from None
-    if "float" in text:
-        try:
-            return float(value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{key}: expected a number, got {value!r}") from None
-    return str(value)
+    try:
+        return parse_value(value, hint)
+    except ValueError as e:
+        raise ConfigError(f"{key}: {e}") from None
 
 
 def _build(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
@@ -379,6 +321,7 @@ __all__ = [
     "TrainConfig",
     "WandbConfig",
     "apply_overrides",
+    "field_docs",
     "flat_keys",
     "help_text",
     "load_config",

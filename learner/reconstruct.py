@@ -28,8 +28,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from common import sfm
-from common.config import field_docs, from_namespace
+from common import flags, sfm
 from common.data.errors import BadInputError
 from common.homography import list_images
 
@@ -238,32 +237,22 @@ def main(cfg: ReconstructConfig) -> Path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The ``rfp reconstruct`` flags (one per config field)."""
-    docs = {k: v.replace("``", "") for k, v in field_docs(ReconstructConfig).items()}
-    a = parser.add_argument
-    a("--images", metavar="DIR", required=True, help=docs["images"])
-    a("--output", metavar="DATA", required=True, help=docs["output"])
-    a("--matcher", choices=MATCHERS, default="exhaustive", help=docs["matcher"])
-    a("--overlap", type=int, default=10, help=docs["overlap"])
-    a(
-        "--camera-model",
-        choices=sfm.CAMERA_MODELS,
-        default="SIMPLE_RADIAL",
-        help=docs["camera_model"],
+    """The ``rfp reconstruct`` flags: one per config field."""
+    flags.add_arguments(
+        parser,
+        ReconstructConfig,
+        custom={
+            "images": {"required": True, "metavar": "DIR"},
+            "output": {"required": True, "metavar": "DATA"},
+            "matcher": {"choices": MATCHERS},
+            "camera_model": {"choices": sfm.CAMERA_MODELS},
+        },
     )
-    a("--single-camera", action="store_true", help=docs["single_camera"])
-    a("--max-image-dim", type=int, default=3200, help=docs["max_image_dim"])
-    a("--max-features", type=int, default=8192, help=docs["max_features"])
-    a("--link", action="store_true", help=docs["link"])
-    a("--overwrite", action="store_true", help=docs["overwrite"])
-    a("--seed", type=int, default=0, help=docs["seed"])
-    a("--num-threads", type=int, default=-1, help=docs["num_threads"])
-    a("--no-progress", dest="progress", action="store_false", help="no progress bar")
-    a("--verbose", action="store_true", help=docs["verbose"])
+
 
 
 def config_from_args(args: argparse.Namespace) -> ReconstructConfig:
     """The validated config of parsed ``rfp reconstruct`` arguments."""
-    cfg = from_namespace(ReconstructConfig, args)
+    cfg = flags.from_namespace(ReconstructConfig, args)
     check_config(cfg)
     return cfg

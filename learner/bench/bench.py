@@ -32,13 +32,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.config import EstimatorConfig, from_namespace
+from common import flags
+from common.config import EstimatorConfig
 from common.system import flush_denormals, peak_rss_mb
 from learner.bench.config import BenchConfig, resolve
 from learner.bench.parts import (
     blackbox_cost,
     correspondence_task,
-    dataclass_arguments,
     parse_size,
     synthetic_correspondences,
 )
@@ -305,11 +305,13 @@ def _run(cfg: BenchConfig, out_path: Path, counts, sizes, total: int) -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """One flag per :class:`BenchConfig` field (``--max-actors`` for
     ``max_actors``; tuples comma-separated), help from the field docstrings."""
-    dataclass_arguments(parser, BenchConfig)
+    flags.add_arguments(parser, BenchConfig)
+
 
 
 def config_from_args(args: argparse.Namespace) -> BenchConfig:
-    return from_namespace(BenchConfig, args)
+    return flags.from_namespace(BenchConfig, args)
+
 
 
 __all__ = [

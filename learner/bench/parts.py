@@ -9,20 +9,16 @@ when the work runs on a GPU, so asynchronous kernels are charged to their stage.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import time
-import types
-import typing
 from collections.abc import Callable, Iterator
-from dataclasses import fields
 
 import cv2
 import numpy as np
 import torch
 
 from common import sampling
-from common.config import EstimatorConfig, ModelConfig, SamplingConfig, field_docs
+from common.config import EstimatorConfig, ModelConfig, SamplingConfig
 from common.detection import image_to_tensor
 from common.geometry import essential_from_pose
 from common.models.registry import build_backbone
@@ -293,48 +289,3 @@ def parse_size(text: str) -> tuple[int, int]:
     if h < 8 or w < 8:
         raise ValueError(f"image size {text!r}: at least 8x8")
     return h, w
-
-
-def dataclass_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
-    """One flag per field of the dataclass ``cls`` (``--max-actors`` for
-    ``max_actors``; tuples comma-separated), help from the field docstrings."""
-    docs = field_docs(cls)
-    hints = typing.get_type_hints(cls)
-    for f in fields(cls):
-        flag = "--" + f.name.replace("_", "-")
-        help_ = " ".join(docs.get(f.name, "").split()) + f" (default: {f.default})"
-        hint = hints[f.name]
-        if hint is bool:
-            parser.add_argument(
-                flag,
-                action=argparse.BooleanOptionalAction,
-                default=f.default,
-                help=help_,
-            )
-            continue
-        parser.add_argument(
-            flag, type=_parser(hint, f.name), default=f.default, help=help_
-        )
-
-
-def _parser(hint, name: str):
-    """A string-to-value function for a field's type (``None``/``none`` for an
-    optional field; comma-separated items for a tuple)."""
-    args = typing.get_args(hint)
-    optional = isinstance(hint, types.UnionType) and type(None) in args
-    base = next(a for a in args if a is not type(None)) if optional else hint
-    is_tuple = typing.get_origin(base) is tuple
-    item = typing.get_args(base)[0] if is_tuple else base
-
-    def parse(text: str):
-        if optional and text.lower() == "none":
-            return None
-        try:
-            if is_tuple:
-                return tuple(item(v) for v in text.split(",") if v.strip())
-            return item(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"--{name}: bad value {text!r}") from None
-
-    parse.__name__ = name
-    return parse

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from common.config import field_docs, from_namespace
+from common import flags
 from common.data.io import read_image, resize_pair
 from common.eval_spec import parse_methods
 from common.evaluation import build_method
@@ -58,7 +58,7 @@ from common.homography import (
 )
 from common.system import resolve_device
 from common.viz import save_png
-from learner.eval.report import add_feature_arguments, write_report
+from learner.eval.report import feature_flags, write_report
 
 GROUPS = ("illumination", "viewpoint")
 
@@ -280,27 +280,24 @@ def main(cfg: HomographyEvalConfig) -> Path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The ``rfp eval-homography`` flags (one per config field)."""
-    docs = {k: v.replace("``", "") for k, v in field_docs(HomographyEvalConfig).items()}
-    a = parser.add_argument
+    """The ``rfp eval-homography`` flags: one per config field."""
     src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--images", metavar="DIR", help=docs["images"])
-    src.add_argument("--hpatches", metavar="DIR", help=docs["hpatches"])
-    add_feature_arguments(a, docs, " Repeat to compare methods side by side.")
-    a("--output", default="homography.json", help=docs["output"])
-    a("--max-image-dim", type=int, help=docs["max_image_dim"])
-    a("--max-sequences", type=int, help=docs["max_sequences"])
-    a("--all-sequences", action="store_true", help=docs["all_sequences"])
-    a("--save-sequences", metavar="DIR", help=docs["save_sequences"])
-    a("--max-keypoints", type=int, default=2000, help=docs["max_keypoints"])
-    a("--nms-radius", type=int, default=4, help=docs["nms_radius"])
-    a("--seed", type=int, default=0, help=docs["seed"])
-    a("--device", default="auto", help=docs["device"])
-    a("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    flags.add_arguments(
+        parser,
+        HomographyEvalConfig,
+        repeat=("features",),
+        custom={
+            "images": {"group": src, "metavar": "DIR"},
+            "hpatches": {"group": src, "metavar": "DIR"},
+            "save_sequences": {"metavar": "DIR"},
+            **feature_flags(" Repeat to compare methods side by side."),
+        },
+    )
+
 
 
 def config_from_args(args: argparse.Namespace) -> HomographyEvalConfig:
     """The validated config of parsed ``rfp eval-homography`` arguments."""
-    cfg = from_namespace(HomographyEvalConfig, args, tuples=("features",))
+    cfg = flags.from_namespace(HomographyEvalConfig, args)
     check_config(cfg)
     return cfg

@@ -33,15 +33,15 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from common.config import field_docs, from_namespace
+from common import flags
 from common.eval_spec import FORMATS, EvalConfig, check_config
 from common.evaluation import DETECTIONS
 from common.viz import plot_cumulative_errors, save_png
 from learner.dashboard import MODES, log_eval_results, resolve_mode
 from learner.dashboard_media import eval_match_pictures
 from learner.eval.report import (
-    add_feature_arguments,
     error_panels,
+    feature_flags,
     markdown_table,
     summarise,
     write_report,
@@ -124,39 +124,26 @@ and optionally given a layout (else detected from the files):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The ``rfp eval`` flags (one per :class:`EvalConfig` field)."""
-    docs = {k: v.replace("``", "") for k, v in field_docs(EvalConfig).items()}
+    """The ``rfp eval`` flags: one per :class:`EvalConfig` field."""
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = _HELP_EPILOG
-    a = parser.add_argument
-    a(
-        "--data",
-        action="append",
-        default=[],
-        metavar="[KIND:][FORMAT:]PATH",
-        help=docs["data"],
+    flags.add_arguments(
+        parser,
+        EvalConfig,
+        repeat=("data", "features"),
+        custom={
+            "data": {"metavar": "[KIND:][FORMAT:]PATH"},
+            "format": {"choices": FORMATS},
+            "detection": {"choices": DETECTIONS},
+            "wandb": {"choices": MODES},
+            **feature_flags(),
+        },
     )
-    a("--format", choices=FORMATS, help=docs["format"])
-    a("--vis-threshold", type=float, default=0.05, help=docs["vis_threshold"])
-    add_feature_arguments(a, docs)
-    a("--estimator", default="opencv-ransac", help=docs["estimator"])
-    a("--ngransac-weights", help=docs["ngransac_weights"])
-    a("--max-image-dim", type=int, help=docs["max_image_dim"])
-    a("--max-pairs", type=int, help=docs["max_pairs"])
-    a("--output", default="results.json", help=docs["output"])
-    a("--max-keypoints", type=int, default=2000, help=docs["max_keypoints"])
-    a("--nms-radius", type=int, default=4, help=docs["nms_radius"])
-    a("--detection", choices=DETECTIONS, default="paper", help=docs["detection"])
-    a("--seed", type=int, default=0, help=docs["seed"])
-    a("--device", default="auto", help=docs["device"])
-    a("--workers", type=int, default=0, help=docs["workers"])
-    a("--synthetic-pairs", type=int, default=16, help=docs["synthetic_pairs"])
-    a("--no-progress", dest="progress", action="store_false", help="no progress bar")
-    a("--wandb", choices=MODES, default="disabled", help=docs["wandb"])
+
 
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
     """The :class:`EvalConfig` of parsed ``rfp eval`` arguments (validated)."""
-    cfg = from_namespace(EvalConfig, args, tuples=("data", "features"))
+    cfg = flags.from_namespace(EvalConfig, args)
     check_config(cfg)
     return cfg

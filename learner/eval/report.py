@@ -80,20 +80,17 @@ def write_report(path: Path, results: dict, table: str) -> None:
     print(table)
 
 
-def add_feature_arguments(add, docs: dict[str, str], extra_help: str = "") -> None:
-    """The methods flags of the evaluation stages: ``--features`` (alias
-    ``--method``, repeatable ``NAME[:WEIGHTS]``) and ``--weights``; ``add`` is the
-    parser's ``add_argument``, ``docs`` the config's field docs."""
-    add(
-        "--features",
-        "--method",
-        dest="features",
-        action="append",
-        default=[],
-        metavar="NAME[:WEIGHTS]",
-        help=docs["features"] + extra_help,
-    )
-    add("--weights", help=docs["weights"])
+def feature_flags(extra_help: str = "") -> dict[str, dict]:
+    """The methods flags of the evaluation stages, as :func:`common.flags.add_arguments`
+    customs: ``--features`` (alias ``--method``, repeatable ``NAME[:WEIGHTS]``)."""
+    return {
+        "features": {
+            "names": ["--features", "--method"],
+            "metavar": "NAME[:WEIGHTS]",
+            "help_extra": extra_help,
+        }
+    }
+
 
 
 def write_json(path: Path, results: dict) -> None:

@@ -41,8 +41,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from common import sfm
-from common.config import field_docs, from_namespace
+from common import flags, sfm
 from common.data.errors import BadInputError
 from common.data.io import read_image, resize_pair
 from common.data.yi import read_calibration
@@ -50,7 +49,7 @@ from common.eval_spec import parse_methods
 from common.evaluation import build_method
 from common.homography import extract_features, list_images, match_features
 from common.system import resolve_device
-from learner.eval.report import add_feature_arguments, write_report
+from learner.eval.report import feature_flags, write_report
 
 
 @dataclass(frozen=True)
@@ -323,33 +322,23 @@ def main(cfg: SfmEvalConfig) -> Path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The ``rfp eval-sfm`` flags (one per config field)."""
-    docs = {k: v.replace("``", "") for k, v in field_docs(SfmEvalConfig).items()}
-    a = parser.add_argument
-    a("--images", metavar="DIR", required=True, help=docs["images"])
-    add_feature_arguments(a, docs, " Repeat to compare methods side by side.")
-    a("--output", default="sfm.json", help=docs["output"])
-    a("--max-image-dim", type=int, help=docs["max_image_dim"])
-    a("--max-images", type=int, help=docs["max_images"])
-    a("--max-keypoints", type=int, default=2000, help=docs["max_keypoints"])
-    a("--nms-radius", type=int, default=4, help=docs["nms_radius"])
-    a("--camera", choices=sfm.CAMERA_PRIORS, default="auto", help=docs["camera"])
-    a(
-        "--camera-model",
-        choices=sfm.CAMERA_MODELS,
-        default="SIMPLE_RADIAL",
-        help=docs["camera_model"],
+    """The ``rfp eval-sfm`` flags: one per config field."""
+    flags.add_arguments(
+        parser,
+        SfmEvalConfig,
+        repeat=("features",),
+        custom={
+            "images": {"required": True, "metavar": "DIR"},
+            "camera": {"choices": sfm.CAMERA_PRIORS},
+            "camera_model": {"choices": sfm.CAMERA_MODELS},
+            **feature_flags(" Repeat to compare methods side by side."),
+        },
     )
-    a("--single-camera", action="store_true", help=docs["single_camera"])
-    a("--seed", type=int, default=0, help=docs["seed"])
-    a("--num-threads", type=int, default=-1, help=docs["num_threads"])
-    a("--device", default="auto", help=docs["device"])
-    a("--no-progress", dest="progress", action="store_false", help="no progress bars")
-    a("--verbose", action="store_true", help=docs["verbose"])
+
 
 
 def config_from_args(args: argparse.Namespace) -> SfmEvalConfig:
     """The validated config of parsed ``rfp eval-sfm`` arguments."""
-    cfg = from_namespace(SfmEvalConfig, args, tuples=("features",))
+    cfg = flags.from_namespace(SfmEvalConfig, args)
     check_config(cfg)
     return cfg

@@ -16,7 +16,8 @@ import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from common.config import EstimatorConfig, field_docs, from_namespace
+from common import flags
+from common.config import EstimatorConfig
 from common.eval_spec import (
     FORMATS,
     EvalConfig,
@@ -33,7 +34,7 @@ from common.evaluation import (
 )
 from common.system import resolve_device
 from common.viz import checkpoint_pictures, matches_picture, save_png
-from learner.eval.report import add_feature_arguments
+from learner.eval.report import feature_flags
 
 
 @dataclass(frozen=True)
@@ -109,31 +110,23 @@ def main(cfg: VizConfig) -> Path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The ``rfp viz`` flags (one per :class:`VizConfig` field)."""
-    docs = {k: v.replace("``", "") for k, v in field_docs(VizConfig).items()}
-    a = parser.add_argument
-    a("--data", required=True, metavar="[KIND:]PATH", help=docs["data"])
-    a("--format", choices=FORMATS, help=docs["format"])
-    a("--vis-threshold", type=float, default=0.05, help=docs["vis_threshold"])
-    add_feature_arguments(a, docs)
-    a("--estimator", default="opencv-ransac", help=docs["estimator"])
-    a(
-        "--pair",
-        dest="pairs",
-        type=int,
-        action="append",
-        default=[],
-        help=docs["pairs"] + " Repeat for several (default: 0).",
+    """The ``rfp viz`` flags: one per :class:`VizConfig` field."""
+    flags.add_arguments(
+        parser,
+        VizConfig,
+        repeat=("features", "pairs"),
+        custom={
+            "data": {"required": True, "metavar": "[KIND:]PATH"},
+            "format": {"choices": FORMATS},
+            "pairs": {"names": ["--pair"], "help_extra": " Repeat for several."},
+            **feature_flags(),
+        },
     )
-    a("--max-image-dim", type=int, default=640, help=docs["max_image_dim"])
-    a("--max-keypoints", type=int, default=2000, help=docs["max_keypoints"])
-    a("--output", default="viz", help=docs["output"])
-    a("--device", default="auto", help=docs["device"])
-    a("--seed", type=int, default=0, help=docs["seed"])
+
 
 
 def config_from_args(args: argparse.Namespace) -> VizConfig:
     """The :class:`VizConfig` of parsed ``rfp viz`` arguments (validated)."""
-    cfg = from_namespace(VizConfig, args, tuples=("features", "pairs"))
+    cfg = flags.from_namespace(VizConfig, args)
     parse_methods(cfg.features, cfg.weights)
     return replace(cfg, pairs=cfg.pairs or (0,))

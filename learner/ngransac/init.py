@@ -37,8 +37,6 @@ import argparse
 import json
 import sys
 import time
-import typing
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +44,8 @@ import torch
 import yaml
 from tqdm import tqdm
 
-from common.config import DataConfig, field_docs, from_namespace, to_dict
+from common import flags
+from common.config import DataConfig, to_dict
 from common.data import build_dataset, detect_layout
 from common.models.ngransac import NGRansacNet, load_ngransac, save_ngransac
 from common.system import resolve_device
@@ -210,41 +209,21 @@ def main(cfg: NGRansacInitConfig) -> Path:
 
 
 # ------------------------------------------------------------------------------ cli
-def _optional(kind):
-    def parse(text: str):
-        return None if text.lower() in ("none", "null") else kind(text)
-
-    parse.__name__ = kind.__name__
-    return parse
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """One flag per :class:`NGRansacInitConfig` field (``--batch-size`` for
     ``batch_size``), defaults and help from the dataclass."""
-    docs = field_docs(NGRansacInitConfig)
-    hints = typing.get_type_hints(NGRansacInitConfig)
-    default = NGRansacInitConfig()
-    for f in fields(NGRansacInitConfig):
-        flag = "--" + f.name.replace("_", "-")
-        value = getattr(default, f.name)
-        help_ = " ".join(docs.get(f.name, "").split()) + f" (default: {value})"
-        hint = hints[f.name]
-        if hint is bool:
-            parser.add_argument(
-                flag, action=argparse.BooleanOptionalAction, default=value, help=help_
-            )
-            continue
-        optional = type(None) in typing.get_args(hint)  # `X | None`
-        kind = typing.get_args(hint)[0] if optional else hint
-        choices = {"features": FEATURES, "correspondences": CORRESPONDENCES}
-        kind = _optional(kind) if optional else kind
-        parser.add_argument(
-            flag, type=kind, default=value, choices=choices.get(f.name), help=help_
-        )
+    flags.add_arguments(
+        parser,
+        NGRansacInitConfig,
+        custom={
+            "features": {"choices": FEATURES},
+            "correspondences": {"choices": CORRESPONDENCES},
+        },
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> NGRansacInitConfig:
-    cfg = from_namespace(NGRansacInitConfig, args)
+    cfg = flags.from_namespace(NGRansacInitConfig, args)
     check_config(cfg)
     return cfg
 
