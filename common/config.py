@@ -21,6 +21,12 @@ class ConfigError(ValueError):
     """A configuration file or override is invalid; the message names the key."""
 
 
+#: ``sampling.baseline``: the REINFORCE baselines (learner.reinforce).
+BASELINES = ("mean", "loo")
+#: ``wandb.mode``.
+WANDB_MODES = ("online", "offline", "disabled", "auto")
+
+
 @dataclass(frozen=True)
 class DataConfig:
     source: str = "synthetic"
@@ -312,6 +318,8 @@ def help_text() -> str:
 
 
 __all__ = [
+    "BASELINES",
+    "WANDB_MODES",
     "Config",
     "ConfigError",
     "DataConfig",

@@ -26,12 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import Config, ConfigError, WandbConfig, to_dict
+from common.config import WANDB_MODES, Config, ConfigError, WandbConfig, to_dict
 from common.metrics import cumulative_curve
 from common.viz import plot_cumulative_errors
 from learner.eval.report import error_panels
 
-MODES = ("online", "offline", "disabled", "auto")
+MODES = WANDB_MODES
 #: Seconds to wait for the server to accept the API key (``WANDB_HTTP_TIMEOUT``
 #: overrides it): long enough for a slow link, short enough not to stall a job.
 VERIFY_TIMEOUT_S = 5

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import torch
 
-BASELINES = ("mean", "loo")
+from common.config import BASELINES
 
 
 def baselines(losses: torch.Tensor, kind: str) -> tuple[torch.Tensor, torch.Tensor]:

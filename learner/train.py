@@ -28,6 +28,7 @@ from common.config import (
     preset_path,
     save_config,
 )
+from common.config_check import check_config
 from common.data import build_dataset
 from common.models.ngransac import NGRansacNet, load_ngransac, save_ngransac
 from common.models.registry import build_backbone, export_backbone
@@ -68,10 +69,8 @@ def main(
     config: Config, resume: bool = False, blackbox: BlackBox | None = None
 ) -> Path:
     """Train; returns the run directory. ``resume`` continues from its checkpoint."""
-    if config.train.max_staleness not in (0, 1):
-        raise ValueError(
-            f"train.max_staleness: 0 or 1, got {config.train.max_staleness}"
-        )
+    # Every value checked before a run directory is made or Ray starts.
+    check_config(config)
     run_dir = make_run_dir(config)
     ckpt_path = run_dir / CHECKPOINT
     if resume and not ckpt_path.exists():

@@ -1,0 +1,89 @@
+"""The whole training configuration checked at once, when it is loaded: names
+against the registries (estimators, backbones, data sources, baselines, wandb
+modes), counts and ranges, and that every given path exists. A bad value fails
+here, before a run directory is made or Ray starts, with the valid choices."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from common.config import BASELINES, WANDB_MODES, Config, ConfigError
+from common.data import SOURCES
+from common.estimators import estimator_names
+from common.models.registry import BACKBONES
+
+#: ``train.device``: ``auto``, ``cpu``, ``cuda`` or ``cuda:N``.
+DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
+
+
+def _choice(key: str, value: str, choices) -> str | None:
+    if value in choices:
+        return None
+    return f"{key}: {value!r} is not one of {', '.join(sorted(choices))}"
+
+
+def config_problems(config: Config) -> list[str]:
+    """Every problem of ``config``, one line each (empty: none)."""
+    d, m, s, e, t, w = (
+        config.data,
+        config.model,
+        config.sampling,
+        config.estimator,
+        config.train,
+        config.wandb,
+    )
+    out = [
+        _choice("data.source", d.source, SOURCES),
+        _choice("model.backbone", m.backbone, BACKBONES),
+        _choice("sampling.baseline", s.baseline, BASELINES),
+        _choice("estimator.name", e.name, estimator_names()),
+        _choice("wandb.mode", w.mode, WANDB_MODES),
+    ]
+    if t.max_staleness not in (0, 1):
+        out.append(f"train.max_staleness: 0 or 1, got {t.max_staleness}")
+    if not DEVICE.fullmatch(t.device):
+        out.append(f"train.device: {t.device!r} is not auto, cpu, cuda or cuda:N")
+    positive = {
+        "sampling.num_keypoints": s.num_keypoints,
+        "sampling.keypoint_samples": s.keypoint_samples,
+        "sampling.match_samples": s.match_samples,
+        "estimator.max_iterations": e.max_iterations,
+        "estimator.hypotheses": e.hypotheses,
+        "train.iterations": t.iterations,
+        "train.batch_size": t.batch_size,
+        "train.micro_batch_size": t.micro_batch_size,
+        "train.checkpoint_every": t.checkpoint_every,
+        "train.log_every": t.log_every,
+    }
+    out += [f"{k}: must be at least 1, got {v}" for k, v in positive.items() if v < 1]
+    non_negative = {
+        "train.workers": t.workers,
+        "train.val_every": t.val_every,
+        "wandb.image_every": w.image_every,
+    }
+    out += [
+        f"{k}: must be at least 0, got {v}" for k, v in non_negative.items() if v < 0
+    ]
+    if not 0 < s.match_fraction <= 1:
+        out.append(f"sampling.match_fraction: in (0, 1], got {s.match_fraction}")
+    if d.source != "synthetic" and d.path is None:
+        out.append(f"data.path: required for data.source={d.source}")
+    paths = {
+        "data.path": d.path,
+        "data.val_path": d.val_path,
+        "model.weights": m.weights,
+        "estimator.ngransac_weights": e.ngransac_weights,
+    }
+    for key, path in paths.items():
+        if path is not None and not Path(path).exists():
+            out.append(f"{key}: {path} does not exist")
+    return [p for p in out if p]
+
+
+def check_config(config: Config) -> Config:
+    """``config`` if it has no problem, else a ConfigError listing them all."""
+    problems = config_problems(config)
+    if problems:
+        raise ConfigError("; ".join(problems))
+    return config

@@ -1,0 +1,73 @@
+"""The whole configuration checked when it is loaded: every problem named with
+the valid choices, and a bad value stops ``rfp train`` before the run directory
+or Ray exists."""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+
+from common.config import (
+    Config,
+    ConfigError,
+    load_config,
+    preset_path,
+    with_overrides,
+)
+from common.config_check import check_config, config_problems
+from learner import train
+from tests.conftest import DISK_WEIGHTS
+
+
+def test_the_defaults_and_every_preset_pass():
+    assert config_problems(Config()) == []
+    for name in ("default", "local", "paper"):
+        assert config_problems(load_config(preset_path(name))) == [], name
+
+
+def test_every_problem_is_named_with_its_choices(tmp_path):
+    bad = with_overrides(
+        Config(),
+        model=dict(backbone="vgg", weights=str(tmp_path / "none.pth")),
+        sampling=dict(baseline="median", match_fraction=0.0),
+        estimator=dict(name="magsac"),
+        train=dict(max_staleness=2, workers=-1, device="gpu", batch_size=0),
+        wandb=dict(mode="on"),
+        data=dict(source="pairs"),
+    )
+    problems = config_problems(bad)
+    expected = [
+        "model.backbone: 'vgg' is not one of disk, superpoint, xfeat",
+        "sampling.baseline: 'median' is not one of loo, mean",
+        "estimator.name: 'magsac' is not one of ngransac, opencv-magsac, "
+        "opencv-ransac, poselib",
+        "wandb.mode: 'on' is not one of auto, disabled, offline, online",
+        "train.max_staleness: 0 or 1, got 2",
+        "train.device: 'gpu' is not auto, cpu, cuda or cuda:N",
+        "train.batch_size: must be at least 1, got 0",
+        "train.workers: must be at least 0, got -1",
+        "sampling.match_fraction: in (0, 1], got 0.0",
+        "data.path: required for data.source=pairs",
+        f"model.weights: {tmp_path / 'none.pth'} does not exist",
+    ]
+    assert problems == expected
+    with pytest.raises(ConfigError) as e:
+        check_config(bad)
+    assert str(e.value) == "; ".join(expected)
+    disk = dict(backbone="disk", weights=str(DISK_WEIGHTS))
+    fine = with_overrides(Config(), model=disk)
+    assert check_config(fine) is fine
+
+
+def test_a_bad_value_stops_training_before_ray_and_the_run_directory(tmp_path):
+    run_dir = tmp_path / "run"
+    config = load_config(
+        None, ["train.workers=2", "estimator.name=magsac", f"run_dir={run_dir}"]
+    )
+    ray_before = "ray" in sys.modules and sys.modules["ray"].is_initialized()
+    with pytest.raises(ConfigError, match="estimator.name: 'magsac'"):
+        train.main(config)
+    assert not run_dir.exists()
+    if "ray" in sys.modules:  # the session's instance, if a Ray test started it
+        assert sys.modules["ray"].is_initialized() == ray_before
