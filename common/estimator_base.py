@@ -38,7 +38,8 @@ def register(name: str) -> Callable[[Estimator], Estimator]:
 
 def failure(reason: str, num_points: int) -> EstimateResult:
     """A failed estimate with an all-False ``(K,)`` inlier mask."""
-    return EstimateResult(ok=False, inliers=np.zeros(num_points, bool), reason=reason)
+    inliers = np.zeros(num_points, bool)
+    return EstimateResult(failed=True, inliers=inliers, reason=reason)
 
 
 def check_inputs(pts0: np.ndarray, pts1: np.ndarray) -> str:
@@ -77,5 +78,5 @@ def finish(R: np.ndarray, t: np.ndarray, inliers: np.ndarray) -> EstimateResult:
     if not inliers.any():
         return failure("no-model: no inliers", len(inliers))
     return EstimateResult(
-        ok=True, R=np.asarray(R, dtype=np.float64), t=t / norm, inliers=inliers
+        failed=False, R=np.asarray(R, dtype=np.float64), t=t / norm, inliers=inliers
     )

@@ -2,7 +2,7 @@
 
 Every estimator takes normalised camera coordinates ``pts0``, ``pts1`` ``(K, 2)``
 (float64) and returns an :class:`~common.types.EstimateResult`; expected failures
-(too few points, no model, ``cv2.error``) are results with ``ok=False``, never
+(too few points, no model, ``cv2.error``) are results with ``failed=True``, never
 exceptions. ``reason`` starts with one of ``non-finite``, ``too-few-matches``,
 ``degenerate``, ``cv2-error``, ``poselib-error``, ``no-model``, ``bad-input``
 (details may follow a colon).

@@ -59,7 +59,8 @@ class EvalConfig:
     device: str = "auto"
     """auto (CUDA when present), cpu or cuda."""
     workers: int = 0
-    """Parallel Ray evaluators; only 0 (in-process) is implemented so far."""
+    """Ray actors evaluating pairs in parallel (one copy of the networks each); 0
+    evaluates in this process. The records are the same either way."""
     synthetic_pairs: int = 16
     """Pairs of a synthetic data entry."""
     progress: bool = True

@@ -203,8 +203,8 @@ def eval_estimator_config(cfg: EstimatorConfig) -> EstimatorConfig:
     return cfg
 
 
-def guidance_log_weights(
-    guidance: torch.nn.Module | None,
+def ngransac_log_weights(
+    ngransac: torch.nn.Module | None,
     pts0: np.ndarray,
     pts1: np.ndarray,
     ratio: np.ndarray,
@@ -212,12 +212,12 @@ def guidance_log_weights(
     """NG-RANSAC's log sampling weights ``(K,)`` for normalised matches (None:
     no network, or too few matches for its instance norm; the estimator then
     samples uniformly or fails on the count)."""
-    if guidance is None or len(pts0) < 2:
+    if ngransac is None or len(pts0) < 2:
         return None
-    device = next(guidance.parameters()).device
+    device = next(ngransac.parameters()).device
     with torch.no_grad():
         x = ngransac_inputs(pts0, pts1, ratio).to(device)  # (1, 5, K, 1)
-        return guidance(x)[0].double().cpu().numpy()
+        return ngransac(x)[0].double().cpu().numpy()
 
 
 def evaluate_matches(
@@ -225,7 +225,7 @@ def evaluate_matches(
     matches: PairMatches,
     estimator_cfg: EstimatorConfig,
     rng: np.random.Generator,
-    guidance: torch.nn.Module | None = None,
+    ngransac: torch.nn.Module | None = None,
 ) -> dict:
     """Estimate and score a pair's matches; see :func:`evaluate_pair`."""
     k0 = matches.kpts0[matches.idx0]  # (K, 2) pixels
@@ -235,7 +235,7 @@ def evaluate_matches(
     t0 = time.perf_counter()
     log_weights = None
     if estimator_cfg.name == "ngransac":
-        log_weights = guidance_log_weights(guidance, pts0, pts1, matches.ratio)
+        log_weights = ngransac_log_weights(ngransac, pts0, pts1, matches.ratio)
     estimator = get_estimator(estimator_cfg.name)
     result: EstimateResult = estimator(pts0, pts1, estimator_cfg, log_weights, rng)
     t_est = time.perf_counter() - t0
@@ -251,7 +251,7 @@ def evaluate_matches(
         "error": float(err),
         "err_R": float(e_R),
         "err_t": float(e_t),
-        "failed": not result.ok,
+        "failed": result.failed,
         "reason": result.reason,
         "keypoints0": int(len(matches.kpts0)),
         "keypoints1": int(len(matches.kpts1)),
@@ -277,7 +277,7 @@ def evaluate_pair(
     method: FeatureMethod,
     estimator_cfg: EstimatorConfig,
     rng: np.random.Generator,
-    guidance: torch.nn.Module | None = None,
+    ngransac: torch.nn.Module | None = None,
 ) -> dict:
     """Evaluate one pair with one method.
 
@@ -287,7 +287,7 @@ def evaluate_pair(
         estimator_cfg: the robust estimator; pass it through
             :func:`eval_estimator_config` for the test-time NG-RANSAC setting.
         rng: the estimator's randomness.
-        guidance: NG-RANSAC's network (estimator ``ngransac`` only; None samples
+        ngransac: NG-RANSAC's network (estimator ``ngransac`` only; None samples
             uniformly).
 
     Returns:
@@ -301,7 +301,7 @@ def evaluate_pair(
         pictures and the estimate ``R`` ``(3, 3)``, ``t`` ``(3,)`` (dropped by
         :func:`json_record`).
     """
-    return evaluate_matches(pair, method.match(pair), estimator_cfg, rng, guidance)
+    return evaluate_matches(pair, method.match(pair), estimator_cfg, rng, ngransac)
 
 
 def json_record(record: dict) -> dict:
@@ -320,7 +320,7 @@ def evaluate_pairs(
     methods: list[FeatureMethod],
     estimator_cfg: EstimatorConfig,
     seed: int = 0,
-    guidance: torch.nn.Module | None = None,
+    ngransac: torch.nn.Module | None = None,
     on_pair: Callable[[int, Pair], None] | None = None,
 ) -> dict[str, list[dict]]:
     """Evaluate every method on every pair (each pair is loaded once): records per
@@ -330,7 +330,7 @@ def evaluate_pairs(
     for index, pair in enumerate(pairs):
         for method in methods:
             rec = evaluate_pair(
-                pair, method, estimator_cfg, pair_rng(seed, index), guidance
+                pair, method, estimator_cfg, pair_rng(seed, index), ngransac
             )
             out[method.label].append(json_record(rec))
         if on_pair is not None:

@@ -145,7 +145,7 @@ def _fail(reason: str, K: int, counts: np.ndarray | None = None) -> EstimateResu
     if counts is None:
         counts = np.zeros(K, dtype=np.int64)
     return EstimateResult(
-        ok=False, inliers=np.zeros(K, dtype=bool), counts=counts, reason=reason
+        failed=True, inliers=np.zeros(K, dtype=bool), counts=counts, reason=reason
     )
 
 
@@ -163,7 +163,7 @@ def ngransac(
     None) and scores at threshold ``cfg.threshold``. ``counts`` ``(K,)`` int64 is how
     often each correspondence was drawn (``counts.sum() == 5 * S`` whenever sets
     were drawn; zeros when the input was rejected before drawing). Deterministic
-    given ``rng``. Expected failures are ``ok=False`` results, never exceptions.
+    given ``rng``. Expected failures are ``failed=True`` results, never exceptions.
     """
     pts0, pts1 = as_points(pts0), as_points(pts1)
     K = len(pts0)

@@ -64,7 +64,7 @@ def estimate_error(
     angle ``arccos((tr - 1) / 2)`` turns such a deficit into a ~1 degree error
     floor near zero.
     """
-    if not result.ok:
+    if result.failed:
         return FAILURE_ERROR_DEG, FAILURE_ERROR_DEG, FAILURE_ERROR_DEG
     T = np.asarray(T_0to1, dtype=np.float64)
     R, R_gt = nearest_rotation(result.R), nearest_rotation(T[:3, :3])

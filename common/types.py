@@ -40,12 +40,12 @@ class Pair:
 class EstimateResult:
     """Output of a robust estimator on normalised correspondences.
 
-    ``ok`` is False when no model was found (too few points, degenerate sample,
+    ``failed`` is True when no model was found (too few points, degenerate sample,
     ``cv2.error``); ``reason`` says why. ``counts`` is NG-RANSAC's ``(K,)`` number of
     times each correspondence was drawn into a minimal set, else None.
     """
 
-    ok: bool
+    failed: bool
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
     t: np.ndarray = field(default_factory=lambda: np.zeros(3))
     inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))

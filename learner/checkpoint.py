@@ -4,23 +4,15 @@ written (atomically) and what ``--resume`` restores from it."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import torch
 
+from common.atomic import save_atomic
 from common.config import Config, to_dict
 
 #: The checkpoint inside a run directory.
 CHECKPOINT = "checkpoints/last.pt"
-
-
-def atomic_save(obj: object, path: Path) -> None:
-    """Write to a temporary file, then rename: a kill never leaves half a checkpoint."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def truncate_metrics(path: Path, step: int) -> None:
@@ -35,7 +27,7 @@ def truncate_metrics(path: Path, step: int) -> None:
 
 def save_checkpoint(learner, stream, config: Config, run_dir: Path) -> None:
     """The learner (models, optimisers, step), the data cursor and torch's RNG."""
-    atomic_save(
+    save_atomic(
         {
             "learner": learner.state_dict(),
             "data_cursor": stream.cursor,

@@ -155,12 +155,12 @@ class TrainingMedia:
         print("dashboard: no readable validation pair; no pictures")
         return None
 
-    def begin(self, step: int, model, guidance=None) -> None:
+    def begin(self, step: int, model, ngransac=None) -> None:
         """Before the first step (of the run or of a resumed job): the step-0
         pictures, which hold the baseline heat maps."""
         self.since = step + 1
         if step == 0:
-            self.on_step(0, model, guidance)
+            self.on_step(0, model, ngransac)
 
     def due(self, step: int) -> bool:
         return self.pair is not None and step % self.every == 0
@@ -170,11 +170,11 @@ class TrainingMedia:
         if self.every > 0:
             self.errors.extend(float(e) for e in errors)
 
-    def on_step(self, step: int, model, guidance=None) -> dict[str, np.ndarray]:
+    def on_step(self, step: int, model, ngransac=None) -> dict[str, np.ndarray]:
         """Pictures at ``step`` if it is due: written, logged and returned."""
         if not self.due(step):
             return {}
-        pictures = self.pair_pictures(step, model, guidance)
+        pictures = self.pair_pictures(step, model, ngransac)
         images = {f"eval/pair_{k}": v for k, v in pictures.items()}
         histograms = {}
         if self.errors:
@@ -189,10 +189,10 @@ class TrainingMedia:
         self.errors, self.since = [], step + 1
         return pictures
 
-    def pair_pictures(self, step: int, model, guidance=None) -> dict[str, np.ndarray]:
+    def pair_pictures(self, step: int, model, ngransac=None) -> dict[str, np.ndarray]:
         """Matches, heat map and heat-map change of the fixed pair under ``model``."""
         pair = self.pair
-        nets = [m for m in (model, guidance) if m is not None]
+        nets = [m for m in (model, ngransac) if m is not None]
         modes = [m.training for m in nets]
         for m in nets:
             m.eval()  # no batch-norm statistics move, no dropout in the pictures
@@ -205,7 +205,7 @@ class TrainingMedia:
                 method = NetworkMethod(model, self.config.model.backbone)
                 record = evaluate_pair(
                     pair, method, self.estimator, pair_rng(self.config.train.seed, 0),
-                    guidance,
+                    ngransac,
                 )  # fmt: skip
         finally:
             for m, mode in zip(nets, modes, strict=True):
@@ -307,9 +307,9 @@ def eval_match_pictures(cfg, pairs_per_folder: int = 1) -> dict[str, np.ndarray]
     estimator = eval_estimator_config(
         EstimatorConfig(name=cfg.estimator, ngransac_weights=cfg.ngransac_weights)
     )
-    guidance = None
+    ngransac = None
     if cfg.estimator == "ngransac":
-        guidance = load_ngransac(cfg.ngransac_weights).to(device).eval()
+        ngransac = load_ngransac(cfg.ngransac_weights).to(device).eval()
     out: dict[str, np.ndarray] = {}
     index = 0  # the running pair index of rfp eval: the seed of each pair
     for text in cfg.data:
@@ -319,7 +319,7 @@ def eval_match_pictures(cfg, pairs_per_folder: int = 1) -> dict[str, np.ndarray]
             pair = ds[i]
             for m in methods:
                 rec = evaluate_pair(
-                    pair, m, estimator, pair_rng(cfg.seed, index + i), guidance
+                    pair, m, estimator, pair_rng(cfg.seed, index + i), ngransac
                 )
                 title = (
                     f"{m.label} {pair.name}: error {rec['error']:.2f} deg, "

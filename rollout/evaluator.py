@@ -182,9 +182,9 @@ class PairEvaluator:
         self.est_cfg = eval_estimator_config(
             EstimatorConfig(name=cfg.estimator, ngransac_weights=cfg.ngransac_weights)
         )
-        self.guidance = None
+        self.ngransac = None
         if cfg.estimator == "ngransac":
-            self.guidance = load_ngransac(cfg.ngransac_weights).to(device).eval()
+            self.ngransac = load_ngransac(cfg.ngransac_weights).to(device).eval()
         self.datasets = []
         for text in cfg.data:
             spec = parse_data(text)
@@ -209,7 +209,7 @@ class PairEvaluator:
             return {
                 m.label: json_record(
                     evaluate_pair(
-                        pair, m, self.est_cfg, pair_rng(self.seed, index), self.guidance
+                        pair, m, self.est_cfg, pair_rng(self.seed, index), self.ngransac
                     )
                 )
                 for m in self.methods

@@ -17,31 +17,13 @@ from common.config import EstimatorConfig
 from common.estimators import get_estimator
 from common.geometry import (
     MAX_LOSS,
-    essential_from_pose,
     normalize_points,
     pose_error,
     pose_loss,
-    sampson_error_sq,
 )
+from common.metrics import FAILURE_ERROR_DEG, gt_inlier_mask
 from common.system import limit_to_one_thread
 from common.types import EstimateResult, RolloutResult, RolloutTask
-
-#: A correspondence is a ground-truth inlier below this squared Sampson error
-#: (normalised coordinates), the paper's Table 1 statistic.
-GT_INLIER_SAMPSON_SQ = 1e-6
-#: Pose error (degrees) given to a failed run.
-FAILED_ERROR = 180.0
-
-
-def gt_inlier_mask(
-    pts0: np.ndarray, pts1: np.ndarray, T_0to1: np.ndarray
-) -> np.ndarray:
-    """``(K,)`` correspondences whose squared Sampson error to the GT E is < 1e-6."""
-    if len(pts0) == 0:
-        return np.zeros(0, dtype=bool)
-    T = np.asarray(T_0to1, dtype=np.float64)
-    err = sampson_error_sq(pts0, pts1, essential_from_pose(T[:3, :3], T[:3, 3]))
-    return np.nan_to_num(err, nan=np.inf) < GT_INLIER_SAMPSON_SQ
 
 
 def gt_inlier_ratio(pts0: np.ndarray, pts1: np.ndarray, T_0to1: np.ndarray) -> float:
@@ -71,9 +53,9 @@ class RolloutWorker:
         """One run: normalise, estimate, score against the GT (signed ``e_t``)."""
         start = time.perf_counter()
         num = _num_points(task)
-        est = EstimateResult(ok=False, inliers=np.zeros(num, bool))
+        est = EstimateResult(failed=True, inliers=np.zeros(num, bool))
         gt_ratio = 0.0
-        err_R = err_t = FAILED_ERROR
+        err_R = err_t = FAILURE_ERROR_DEG
         try:
             pts0 = normalize_points(task.kpts0, task.K0)
             pts1 = normalize_points(task.kpts1, task.K1)
@@ -82,18 +64,18 @@ class RolloutWorker:
             # Seeded per task, so a run is reproducible wherever it executes.
             rng = np.random.default_rng(task.seed)
             est = self.estimator(pts0, pts1, self.cfg, task.log_weights, rng)
-            if est.ok:
+            if not est.failed:
                 T = np.asarray(task.T_0to1, dtype=np.float64)
                 err_R, err_t = pose_error(est.R, est.t, T[:3, :3], T[:3, 3])
         except Exception as e:  # one bad task must not kill the batch
             est = EstimateResult(
-                ok=False,
+                failed=True,
                 inliers=np.zeros(num, bool),
                 reason=f"exception: {type(e).__name__}: {e}",
             )
-        failed = not est.ok
+        failed = est.failed
         if failed:
-            err_R = err_t = FAILED_ERROR
+            err_R = err_t = FAILURE_ERROR_DEG
             loss = MAX_LOSS
         else:
             loss = float(pose_loss(max(err_R, err_t)))

@@ -35,13 +35,13 @@ import kornia.feature
 import torch
 import torch.nn.functional as F
 
+from common.atomic import save_atomic
 from common.models.base import FeatureNet
 from common.models.dense import bilinear_lookup, cell_log_softmax, crop_map
 from common.models.weights import (
     WeightsError,
     check_state_dict,
     read_checkpoint,
-    save_atomic,
 )
 
 DESC_DIM = 128

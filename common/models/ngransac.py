@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.atomic import save_atomic
+
 #: Residual blocks of the public networks.
 NUM_BLOCKS = 12
 #: Input channels per correspondence: x0, y0, x1, y1 (normalised), side information.
@@ -152,11 +154,8 @@ def save_ngransac(model: NGRansacNet, path: str | os.PathLike) -> None:
     The public files are torch's legacy (non-zip) pickle of a plain state dict; the
     same format keeps exported weights loadable by the public code's older torch.
     """
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    torch.save(state, tmp, _use_new_zipfile_serialization=False)
-    os.replace(tmp, path)
+    save_atomic(state, path, legacy=True)
 
 
 def sampson_error_sq_torch(

@@ -28,9 +28,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.atomic import save_atomic
 from common.models.base import FeatureNet
 from common.models.dense import bilinear_lookup, crop_map
-from common.models.weights import check_state_dict, read_checkpoint, save_atomic
+from common.models.weights import check_state_dict, read_checkpoint
 
 #: Cell size of the heat map and the descriptor grid.
 CELL = 8

@@ -49,10 +49,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.atomic import save_atomic
 from common.models.base import FeatureNet
 from common.models.dense import crop_map
 from common.models.superpoint import cells_to_pixels
-from common.models.weights import check_state_dict, read_checkpoint, save_atomic
+from common.models.weights import check_state_dict, read_checkpoint
 
 DESC_DIM = 64
 CELL = 8

@@ -150,7 +150,7 @@ def evaluate_sequence(seq: Sequence, method) -> list[dict]:
     return out
 
 
-def summarise_pairs(records: list[dict]) -> dict:
+def summarize_pairs(records: list[dict]) -> dict:
     """MMA, its AUC and the mean counts of a group of pair records."""
     acc = [r["accuracy"] for r in records]
     mma = mean_matching_accuracy(acc)
@@ -176,11 +176,11 @@ def _first_per_sequence(records: list[dict]) -> list[dict]:
 
 
 def group_summaries(records: list[dict]) -> dict:
-    out = {"all": summarise_pairs(records)}
+    out = {"all": summarize_pairs(records)}
     for group in GROUPS:
         recs = [r for r in records if r["kind"] == group]
         if recs:
-            out[group] = summarise_pairs(recs)
+            out[group] = summarize_pairs(recs)
     return out
 
 

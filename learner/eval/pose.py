@@ -43,7 +43,7 @@ from learner.eval.report import (
     error_panels,
     feature_flags,
     markdown_table,
-    summarise,
+    summarize,
     write_report,
 )
 from rollout.evaluator import PairEvaluator
@@ -51,7 +51,7 @@ from rollout.pool import evaluate_pairs
 
 
 def run(cfg: EvalConfig) -> dict:
-    """Evaluate and summarise; returns the results.json content."""
+    """Evaluate and summarize; returns the results.json content."""
     check_config(cfg)
     evaluator = PairEvaluator(cfg)
     specs, methods, datasets = evaluator.specs, evaluator.methods, evaluator.datasets
@@ -71,7 +71,7 @@ def run(cfg: EvalConfig) -> dict:
     }
     out: dict = {"config": asdict(cfg), "methods": {}}
     for s, m in zip(specs, methods, strict=True):
-        out["methods"][m.label] = summarise(records[m.label], kinds)
+        out["methods"][m.label] = summarize(records[m.label], kinds)
         out["methods"][m.label].update(
             features=s.features, weights=s.weights, estimator=cfg.estimator
         )

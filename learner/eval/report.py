@@ -8,12 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
+from common.atomic import write_text_atomic
 from common.metrics import mean_summary, scene_summary
 
 KINDS = ("outdoor", "indoor")
 
 
-def summarise(records: dict[str, list[dict]], kinds: dict[str, str]) -> dict:
+def summarize(records: dict[str, list[dict]], kinds: dict[str, str]) -> dict:
     """Per-scene summaries and the outdoor / indoor / all means of one method."""
     scenes = {}
     for scene, recs in records.items():
@@ -95,9 +96,7 @@ def feature_flags(extra_help: str = "") -> dict[str, dict]:
 
 def write_json(path: Path, results: dict) -> None:
     """results.json via a temporary file and a rename (never half written)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(results, indent=1, default=_json_default))
-    tmp.replace(path)
+    write_text_atomic(path, json.dumps(results, indent=1, default=_json_default))
 
 
 def _json_default(x):

@@ -45,11 +45,11 @@ import yaml
 from tqdm import tqdm
 
 from common import flags
+from common.atomic import save_atomic
 from common.config import DataConfig, to_dict
 from common.data import build_dataset, detect_layout
 from common.models.ngransac import NGRansacNet, load_ngransac, save_ngransac
 from common.system import resolve_device
-from learner.checkpoint import atomic_save
 from learner.ngransac.config import (
     CORRESPONDENCES,
     FEATURES,
@@ -184,7 +184,7 @@ def main(cfg: NGRansacInitConfig) -> Path:
                 log.write(json.dumps(line) + "\n")
                 log.flush()
             if step % cfg.checkpoint_every == 0 or last:
-                atomic_save(
+                save_atomic(
                     {
                         "ngransac": net.state_dict(),
                         "optimizer": opt.state_dict(),

@@ -106,7 +106,7 @@ def test_recovers_known_pose(name, scene):
     pts0, pts1 = normalised(scene)
     T = scene["T_0to1"]
     res = estimate(name, pts0, pts1, rng=np.random.default_rng(1))
-    assert res.ok, res.reason
+    assert not res.failed, res.reason
     e_R, e_t = pose_error(res.R, res.t, T[:3, :3], T[:3, 3])  # signed e_t
     assert e_R < 1.0 and e_t < 1.0, (e_R, e_t)
     assert res.inliers.shape == (len(pts0),) and res.inliers.dtype == bool
@@ -127,7 +127,7 @@ def test_median_error_over_scenes(name):
         T = sc["T_0to1"]
         res = estimate(name, pts0, pts1, rng=np.random.default_rng(seed))
         errors.append(
-            max(pose_error(res.R, res.t, T[:3, :3], T[:3, 3])) if res.ok else 180
+            180 if res.failed else max(pose_error(res.R, res.t, T[:3, :3], T[:3, 3]))
         )
     assert np.median(errors) < 0.5, errors
     assert max(errors) < 2.0, errors
@@ -182,7 +182,7 @@ def degenerate_inputs() -> dict[str, tuple[np.ndarray, np.ndarray, str]]:
 def test_degenerate_input_is_a_failure_value(name, case):
     pts0, pts1, prefix = degenerate_inputs()[case]
     res = estimate(name, pts0, pts1)
-    assert not res.ok
+    assert res.failed
     assert res.reason.startswith(prefix), res.reason
     assert res.inliers.shape == (len(pts0),) and not res.inliers.any()
 
@@ -194,7 +194,7 @@ def test_exactly_five_points(name, scene):
     pts0, pts1 = normalised(scene)
     idx = np.flatnonzero(scene["inlier"])[:5]
     res = estimate(name, pts0[idx], pts1[idx])
-    assert res.ok, res.reason
+    assert not res.failed, res.reason
     E = essential_from_pose(res.R, res.t)
     assert np.all(sampson_error_sq(pts0[idx], pts1[idx], E) < 1e-6)
     # Of the stacked solutions the kept one passes the cheirality check on all 5:
@@ -215,7 +215,7 @@ def test_threshold_takes_effect(name):
     for thr in (1e-5, 1e-3, 1e-2):
         cfg = EstimatorConfig(name=name, threshold=thr)
         res = estimate(name, pts0, pts1, cfg)
-        counts[thr] = int(res.inliers.sum()) if res.ok else 0
+        counts[thr] = int(res.inliers.sum()) if not res.failed else 0
     # 1 px noise is ~0.0012 normalised: 1e-5 keeps a handful of lucky matches, 1e-2
     # (about 8 px) keeps nearly every true inlier.
     assert counts[1e-5] < 0.1 * n_true, counts
@@ -231,7 +231,7 @@ def test_poselib_inliers_follow_its_threshold():
     for thr in (5e-4, 2e-3):
         cfg = EstimatorConfig(name="poselib", threshold=thr)
         res = estimate("poselib", pts0, pts1, cfg)
-        assert res.ok
+        assert not res.failed
         err = sampson_error_sq(pts0, pts1, essential_from_pose(res.R, res.t))
         agree = np.mean((err < thr**2) == res.inliers)
         assert agree > 0.99, (thr, agree)
@@ -255,7 +255,7 @@ def test_same_seed_same_result(name, scene):
     pts0, pts1 = normalised(scene)
     a = estimate(name, pts0, pts1, rng=np.random.default_rng(9))
     b = estimate(name, pts0, pts1, rng=np.random.default_rng(9))
-    assert a.ok and b.ok
+    assert not a.failed and not b.failed
     np.testing.assert_array_equal(a.R, b.R)
     np.testing.assert_array_equal(a.t, b.t)
     np.testing.assert_array_equal(a.inliers, b.inliers)
@@ -271,7 +271,7 @@ def test_the_seed_takes_effect(name, scene):
     results = [
         estimate(name, pts0, pts1, rng=np.random.default_rng(s)) for s in range(4)
     ]
-    assert all(r.ok for r in results)
+    assert all(not r.failed for r in results)
     rotations = {r.R.tobytes() for r in results}
     assert len(rotations) > 1, "every seed gave the same pose"
     for r in results:  # the mask is in the input order: its points are inliers

@@ -119,10 +119,10 @@ def test_ngransac_uses_the_guidance_network_and_1000_hypotheses(tum_pair):
     assert cfg.hypotheses == 1000
     assert eval_estimator_config(EstimatorConfig()).hypotheses == 16  # unchanged
     net = load_ngransac(NGRANSAC)
-    rec = evaluate_pair(tum_pair, RootSiftMethod(), cfg, pair_rng(0, 0), guidance=net)
+    rec = evaluate_pair(tum_pair, RootSiftMethod(), cfg, pair_rng(0, 0), ngransac=net)
     assert not rec["failed"]
     assert rec["error"] < 10.0  # an easy indoor pair (1 s apart)
-    again = evaluate_pair(tum_pair, RootSiftMethod(), cfg, pair_rng(0, 0), guidance=net)
+    again = evaluate_pair(tum_pair, RootSiftMethod(), cfg, pair_rng(0, 0), ngransac=net)
     assert again["error"] == rec["error"]  # deterministic given the generator
     # Independently: the estimator called with the network's own log weights on
     # the same matches and generator gives the same pose ...

@@ -64,7 +64,7 @@ def synthetic_matches(num: int, outlier_frac: float, seed: int, noise_px=0.5):
 
 
 def max_error(result, R, t) -> float:
-    return max(pose_error(result.R, result.t, R, t)) if result.ok else 180.0
+    return max(pose_error(result.R, result.t, R, t)) if not result.failed else 180.0
 
 
 def test_registered_under_ngransac():
@@ -77,7 +77,7 @@ def test_recovers_known_pose_with_uniform_weights():
     res = ngransac(
         pts0, pts1, EstimatorConfig(hypotheses=S), None, np.random.default_rng(0)
     )
-    assert res.ok, res.reason
+    assert not res.failed, res.reason
     assert max_error(res, R, t) < 2.0
     assert res.counts.shape == (400,) and res.counts.dtype == np.int64
     assert res.counts.sum() == MIN_SET * S
@@ -225,7 +225,7 @@ def test_degenerate_input_is_a_failure_value(case):
     res = ngransac(
         pts0, pts1, EstimatorConfig(hypotheses=16), lw, np.random.default_rng(0)
     )
-    assert not res.ok and res.reason
+    assert res.failed and res.reason
     assert res.counts.shape == (len(pts0),) and res.counts.sum() == 0
     assert res.inliers.shape == (len(pts0),) and not res.inliers.any()
 
@@ -238,7 +238,7 @@ def test_no_solution_keeps_the_drawn_counts():
     res = ngransac(pts0, pts1, cfg, None, np.random.default_rng(0))
     sets = draw_minimal_sets(np.full(5, 0.2), 1, np.random.default_rng(0))
     assert len(np.unique(sets)) < 5  # the seed draws a repeated index
-    assert not res.ok and res.reason.startswith("no-model")
+    assert res.failed and res.reason.startswith("no-model")
     np.testing.assert_array_equal(res.counts, np.bincount(sets[0], minlength=5))
 
 
@@ -247,7 +247,7 @@ def test_mismatched_log_weights_is_bad_input():
     res = ngransac(
         pts0, pts1, EstimatorConfig(), np.zeros(29), np.random.default_rng(0)
     )
-    assert not res.ok and res.reason.startswith("bad-input") and "(30,)" in res.reason
+    assert res.failed and res.reason.startswith("bad-input") and "(30,)" in res.reason
 
 
 def test_a_correspondence_held_at_two_indices_is_a_repeat():
@@ -266,5 +266,5 @@ def test_a_correspondence_held_at_two_indices_is_a_repeat():
     p = sampling_probabilities(lw, 6)
     sets = draw_minimal_sets(p, 200, np.random.default_rng(0))
     assert (np.sort(sets, axis=1) == np.arange(5)).all(axis=1).sum() > 0
-    assert not res.ok and res.reason.startswith("no-model"), res.reason
+    assert res.failed and res.reason.startswith("no-model"), res.reason
     assert res.counts.sum() == 5 * 200 and res.counts[5] == 0

@@ -122,17 +122,17 @@ def _T(R, t):
 def test_estimate_error_sign_invariant_and_failure():
     T_gt = _T(np.eye(3), [1.0, 0.0, 0.0])
     # Rotation off by 10 degrees, translation flipped (E fixes t up to sign: 0).
-    est = EstimateResult(ok=True, R=_rot_z(10.0), t=np.array([-1.0, 0.0, 0.0]))
+    est = EstimateResult(failed=False, R=_rot_z(10.0), t=np.array([-1.0, 0.0, 0.0]))
     e_R, e_t, err = estimate_error(est, T_gt)
     assert e_R == pytest.approx(10.0)
     assert e_t == pytest.approx(0.0, abs=1e-6)
     assert err == pytest.approx(10.0)
     # Translation 30 degrees off: sign-invariant angle 30 (not 150) either way.
     t30 = [np.cos(np.radians(150)), np.sin(np.radians(150)), 0.0]
-    e_R, e_t, err = estimate_error(EstimateResult(ok=True, t=np.array(t30)), T_gt)
+    e_R, e_t, err = estimate_error(EstimateResult(failed=False, t=np.array(t30)), T_gt)
     assert e_t == pytest.approx(30.0)
     assert err == pytest.approx(30.0)
-    failed = EstimateResult(ok=False, reason="no-model")
+    failed = EstimateResult(failed=True, reason="no-model")
     assert estimate_error(failed, T_gt) == (FAILURE_ERROR_DEG,) * 3
 
 
@@ -209,8 +209,8 @@ def test_estimate_error_projects_a_slightly_non_orthonormal_ground_truth():
     R = _rot_z(3.0)
     T_gt = _T(0.9998 * R, [0.0, 0.0, 1.0])
     e_R, e_t, _ = estimate_error(
-        EstimateResult(ok=True, R=R, t=np.array([0, 0, 1.0])), T_gt
+        EstimateResult(failed=False, R=R, t=np.array([0, 0, 1.0])), T_gt
     )
     assert e_R == pytest.approx(0.0, abs=1e-5)
-    est = EstimateResult(ok=True, R=_rot_z(5.0), t=np.array([0, 0, 1.0]))
+    est = EstimateResult(failed=False, R=_rot_z(5.0), t=np.array([0, 0, 1.0]))
     assert estimate_error(est, T_gt)[0] == pytest.approx(2.0)

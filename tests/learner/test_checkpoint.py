@@ -1,20 +1,10 @@
-"""The checkpoint's atomic write and the metrics lines a resumed run drops."""
+"""The metrics lines a resumed run drops (the atomic write: test_atomic.py)."""
 
 from __future__ import annotations
 
 import json
 
-import torch
-
-from learner.checkpoint import CHECKPOINT, atomic_save, truncate_metrics
-
-
-def test_atomic_save_leaves_only_the_finished_file(tmp_path):
-    path = tmp_path / CHECKPOINT
-    atomic_save({"w": torch.arange(3)}, path)
-    atomic_save({"w": torch.arange(4)}, path)  # replaces, never appends
-    assert sorted(p.name for p in path.parent.iterdir()) == ["last.pt"]
-    assert torch.equal(torch.load(path)["w"], torch.arange(4))
+from learner.checkpoint import truncate_metrics
 
 
 def test_truncate_metrics_keeps_lines_up_to_the_checkpoints_step(tmp_path):

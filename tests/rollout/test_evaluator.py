@@ -45,8 +45,8 @@ def test_ngransac_validation_uses_the_broadcast_network():
     cfg = _config()
     worker = ValidationWorker(cfg)
     model, _ = build_backbone(cfg.model)
-    guidance = load_ngransac(PUBLIC_NET).eval()
-    summary = worker.evaluate(broadcast_state(model, guidance), 7)
+    ngransac = load_ngransac(PUBLIC_NET).eval()
+    summary = worker.evaluate(broadcast_state(model, ngransac), 7)
     assert summary["version"] == 7 and summary["ngransac_version"] == 7
 
     method = NetworkMethod(model.eval(), "disk")
@@ -56,7 +56,7 @@ def test_ngransac_validation_uses_the_broadcast_network():
         for i, pair in enumerate(worker.pairs):
             m = method.match(pair)
             rng = pair_rng(cfg.train.seed, i)
-            guided.append(evaluate_matches(pair, m, est, rng, guidance)["error"])
+            guided.append(evaluate_matches(pair, m, est, rng, ngransac)["error"])
             rng = pair_rng(cfg.train.seed, i)
             uniform.append(evaluate_matches(pair, m, est, rng, None)["error"])
     assert summary["errors"] == pytest.approx(guided, abs=1e-9)
