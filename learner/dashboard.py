@@ -8,8 +8,9 @@ with a missing or rejected key fails at once with :class:`WandbLoginError`, ``au
 falls back to offline (``wandb sync`` uploads such a run later). The run id is kept
 in ``RUN_DIR/wandb_id.txt``, so ``--resume`` continues the same wandb run.
 
-:func:`read_wandb_file` reads a run's ``.wandb`` transaction log back (offline runs,
-tests) with wandb's own protobuf records.
+:func:`read_wandb_file` reads a run's ``.wandb`` transaction log back with wandb's
+own protobuf records (:func:`finish` waits for its exit record; the tests' history
+reader, :mod:`tests.helpers.wandb_file`, builds on it).
 """
 
 from __future__ import annotations
@@ -390,32 +391,3 @@ def read_wandb_file(path: str | Path) -> Iterator:
             record.ParseFromString(b"".join(parts))
             parts = []
             yield record
-
-
-def wandb_history(path: str | Path) -> tuple[str, dict, list[dict]]:
-    """``(run id, config, history rows)`` of a ``.wandb`` file; a row maps each
-    logged key to its value (media as wandb's JSON description, with ``_type``)."""
-    run_id, config, rows = "", {}, []
-    for r in read_wandb_file(path):
-        kind = r.WhichOneof("record_type")
-        if kind == "run":
-            run_id = r.run.run_id
-            _merge(config, r.run.config.update)
-        elif kind == "config":
-            _merge(config, r.config.update)
-        elif kind == "history":
-            rows.append(_merge({}, r.history.item))
-    return run_id, config, rows
-
-
-def _merge(out: dict, items) -> dict:
-    """Set ``out[k1][k2]... = value`` for wandb's (nested) key / JSON value items."""
-    import json
-
-    for item in items:
-        keys = list(item.nested_key) or [item.key]
-        node = out
-        for k in keys[:-1]:
-            node = node.setdefault(k, {})
-        node[keys[-1]] = json.loads(item.value_json)
-    return out

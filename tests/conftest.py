@@ -27,6 +27,13 @@ SHARED = Path(__file__).resolve().parent.parent.parent / "shared"
 DISK_WEIGHTS = SHARED / "weights" / "disk_depth.pth"
 
 
+def pytest_collection_modifyitems(config, items):
+    """Every test that uses the session's Ray instance is a ``ray`` test."""
+    for item in items:
+        if "ray_local" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.ray)
+
+
 @pytest.fixture(scope="session")
 def ray_local():
     """A local Ray instance with 3 logical CPUs bound to 127.0.0.1, shut down at the

@@ -165,6 +165,7 @@ def test_pool_log_prob_numpy_and_torch_agree_and_gradient_is_counts():
     np.testing.assert_array_equal(lw.grad.numpy(), counts)
 
 
+@pytest.mark.slow
 def test_uniform_1000_hypotheses_no_worse_than_opencv_ransac():
     opencv = get_estimator("opencv-ransac")
     for frac in (0.4, 0.6):

@@ -77,6 +77,7 @@ def test_match_probability_change_colours():
     assert up[0] > up[2] + 50 and down[2] > down[0] + 50
 
 
+@pytest.mark.slow
 def test_fixed_match_probabilities_is_softmax_of_descriptor_distances():
     model = load_disk(SHARED / "weights/disk_depth.pth").eval()
     image = read_image(SHARED / "data/tum_fr3_office/images/1341847981.726650.png")
@@ -94,6 +95,7 @@ def test_fixed_match_probabilities_is_softmax_of_descriptor_distances():
     assert heat.shape == (64, 96) and heat.sum() == pytest.approx(1.0)
 
 
+@pytest.mark.slow
 def test_plot_and_png_round_trip(tmp_path):
     one = plot_cumulative_errors({"a": [1.0, 2.0, 180.0], "b": [5.0]}, title="x")
     two = plot_cumulative_errors(

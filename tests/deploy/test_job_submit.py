@@ -26,7 +26,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from learner.dashboard import wandb_history
+from tests.helpers.wandb_file import wandb_history
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parents[2]
 RAY = str(Path(sys.executable).with_name("ray"))

@@ -25,12 +25,11 @@ from learner.dashboard import (
     WandbLoginError,
     finish,
     load_api_key,
-    read_wandb_file,
     resolve_mode,
-    wandb_history,
 )
 from learner.dashboard_media import SCENE_COLUMNS
 from tests.helpers.configs import FAST
+from tests.helpers.wandb_file import read_wandb_file, wandb_history
 
 
 @pytest.fixture
@@ -61,6 +60,7 @@ def _by_step(rows: list[dict]) -> dict[int, dict]:
     return out
 
 
+@pytest.mark.slow
 def test_offline_training_run_reads_back(tmp_path, no_credentials):
     cfg = _config(
         tmp_path,
@@ -149,6 +149,7 @@ def test_offline_training_run_reads_back(tmp_path, no_credentials):
     assert z["heat0"].sum() == pytest.approx(1.0)
 
 
+@pytest.mark.slow
 def test_resume_logs_to_the_same_run(tmp_path, no_credentials):
     cfg = _config(tmp_path, "train.iterations=2", "wandb.mode=offline")
     run_dir = train.main(cfg)
@@ -310,6 +311,7 @@ def test_rfp_eval_logs_table_curves_and_matches(tmp_path, no_credentials):
     assert (files / row[key]["path"]).is_file()
 
 
+@pytest.mark.slow
 def test_actor_memory_is_logged_with_the_pictures(tmp_path, ray_local):
     cfg = _config(
         tmp_path,

@@ -215,6 +215,7 @@ def flat_grads(params) -> torch.Tensor:
     )
 
 
+@pytest.mark.slow
 def test_learner_gradient_matches_exact_gradient_by_enumeration():
     cfg = with_overrides(
         Config(),

@@ -32,6 +32,8 @@ import pytest
 from tests.conftest import DISK_WEIGHTS
 from tests.helpers.damage import run_arm
 
+pytestmark = pytest.mark.slow
+
 #: Most key points on the tiles: their share of the key-point mass goes from
 #: about 0.3 (DISK) to 0.8.
 BETA_DAMAGED = 3.0

@@ -65,6 +65,7 @@ def _weights(run_dir: Path) -> dict:
     return torch.load(run_dir / "weights" / "superpoint.pth", weights_only=True)
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly(tmp_path):
     """4 steps straight == 2 steps, stop, resume to 4: same weights, same metrics."""
     straight = train.main(_config(tmp_path, "train.iterations=4", name="straight"))
@@ -168,6 +169,7 @@ def test_cli_train_runs_with_flags(tmp_path):
     assert cfg.wandb.mode == "disabled"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("staleness", [0, 1])
 def test_distributed_run_with_two_actors(tmp_path, ray_local, staleness):
     run_dir = train.main(

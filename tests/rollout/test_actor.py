@@ -71,6 +71,7 @@ def test_busy_time_adds_up_over_the_gathers_of_a_step(ray_local):
     assert pool.stats.busy_total_s[0] > max(per_gather[0][0], per_gather[1][0])
 
 
+@pytest.mark.slow
 def test_actor_killed_mid_step_loses_no_runs(ray_local):
     """Kill one actor while its chunk is running: Ray restarts it and re-runs the
     call; the step gets every run, the restart is counted, the next step works."""

@@ -13,6 +13,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.ray
+
 ROOT = Path(__file__).resolve().parents[2]
 
 CONNECT = """
@@ -111,6 +115,7 @@ print(json.dumps(seen))
 """
 
 
+@pytest.mark.slow
 def test_two_instances_in_turn_each_get_a_token_removed_with_them(tmp_path):
     home = tmp_path / "home"
     home.mkdir()

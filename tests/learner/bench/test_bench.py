@@ -52,6 +52,7 @@ def report(tmp_path_factory, ray_local):
     return json.loads(out.read_text()), out
 
 
+@pytest.mark.slow
 def test_report_has_every_section_and_headline(report):
     data, out = report
     for key in ("meta", "blackbox", "rollout", "learner", "step", "reference"):
@@ -71,6 +72,7 @@ def test_report_has_every_section_and_headline(report):
     assert f"{data['speedup_2_over_1']:.2f}" in text
 
 
+@pytest.mark.slow
 def test_blackbox_rows_cover_the_grid_with_ordered_statistics(report):
     rows = report[0]["blackbox"]
     assert [(r["estimator"], r["correspondences"]) for r in rows] == [
@@ -84,6 +86,7 @@ def test_blackbox_rows_cover_the_grid_with_ordered_statistics(report):
         assert r["failure_rate"] == 0.0
 
 
+@pytest.mark.slow
 def test_rollout_throughput_is_consistent_with_its_wall_times(report):
     ro = report[0]["rollout"]
     by_n = {r["actors"]: r for r in ro["by_actors"]}
@@ -119,6 +122,7 @@ def test_rollout_throughput_is_consistent_with_its_wall_times(report):
     assert _positive(ro["run_median_ms"]) and ro["ray_overhead_ms_per_call"] > 0
 
 
+@pytest.mark.slow
 def test_learner_stages_add_up(report):
     (row,) = report[0]["learner"]
     assert (row["backbone"], row["height"], row["width"]) == ("superpoint", 64, 96)
@@ -129,6 +133,7 @@ def test_learner_stages_add_up(report):
     assert row["total_ms"] == pytest.approx(sum(row[f"{s}_ms"] for s in stages))
 
 
+@pytest.mark.slow
 def test_steps_sit_near_their_bound(report):
     data = report[0]
     rows = {(r["mode"], r["batch_size"]): r for r in data["step"]}
@@ -167,6 +172,7 @@ def test_steps_sit_near_their_bound(report):
     assert data["learner_share"] == rows[("distributed", 2)]["learner_share"]
 
 
+@pytest.mark.slow
 def test_reference_ratio_is_the_quotient_of_the_step_times(report):
     data = report[0]
     ref = data["reference"]

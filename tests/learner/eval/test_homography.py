@@ -50,6 +50,7 @@ def check_summaries(method: dict, n_pairs: int) -> list[float]:
     return mma
 
 
+@pytest.mark.slow
 def test_cli_end_to_end_and_hpatches_round_trip(tmp_path):
     images = image_folder(tmp_path)
     out = tmp_path / "res" / "mma.json"

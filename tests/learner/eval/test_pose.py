@@ -203,6 +203,7 @@ def test_eval_synthetic_scene(tmp_path):
     assert results["pairs"]["synthetic"][0]["error"] < 5.0
 
 
+@pytest.mark.slow
 def test_ray_workers_give_the_same_numbers(tmp_path, ray_local):
     """--workers 2 (Ray actors, one pair per call) == --workers 0, pair by pair."""
     kw = dict(

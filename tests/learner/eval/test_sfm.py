@@ -69,6 +69,7 @@ def expected_colmap_keypoints(kpts: np.ndarray, full: np.ndarray, small: np.ndar
     return (kpts + 0.5) * np.array([sx, sy])
 
 
+@pytest.mark.slow
 def test_reichstag_rootsift_reconstruction_matches_the_saved_model(tmp_path):
     out = tmp_path / "sfm.json"
     cli_main(
@@ -131,6 +132,7 @@ def build_backbone_disk():
     return model.eval(), source
 
 
+@pytest.mark.slow
 def test_disk_features_and_matches_are_ours_in_the_database(tmp_path):
     out = tmp_path / "disk.json"
     cli_main(

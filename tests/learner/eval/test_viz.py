@@ -31,6 +31,7 @@ def perturbed_disk(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_viz_two_checkpoints(tmp_path, perturbed_disk):
     parser = argparse.ArgumentParser()
     add_arguments(parser)

@@ -89,6 +89,7 @@ def trained(tmp_path_factory):
         torch.set_num_threads(threads)
 
 
+@pytest.mark.slow
 def test_short_run_lowers_kl_and_guides_towards_inliers(trained):
     net = load_ngransac(trained / "weights" / "ngransac.net")  # strict load
     torch.manual_seed(0)  # the stage's initial weights for seed 0
