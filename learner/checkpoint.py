@@ -5,11 +5,11 @@ it is one: a truncated file or another program's ``.pt`` is rejected, naming it)
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import torch
 
+from common.atomic import save_atomic
 from common.config import Config, to_dict
 
 #: The checkpoint inside a run directory.
@@ -20,55 +20,6 @@ KEYS = ("learner", "data_cursor", "skipped_pairs", "config", "torch_rng")
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be written or read; the message names the file."""
-
-
-def atomic_save(obj: object, path: Path) -> None:
-    """Write to a temporary file, then rename: a kill never leaves half a checkpoint.
-
-    A write that fails midway (a full disk, a folder made read-only) removes the
-    temporary file and raises :class:`CheckpointError`; ``path`` is untouched.
-    """
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(tmp, "wb") as f:
-            sink = _Sink(f)
-            try:
-                torch.save(obj, sink)
-            except RuntimeError:
-                # torch reports a failed write as "unexpected pos": the OSError
-                # behind it says why.
-                if sink.error is not None:
-                    raise sink.error from None
-                raise
-            f.flush()
-            os.fsync(f.fileno())  # on disk before the rename makes it the checkpoint
-        os.replace(tmp, path)
-    except (OSError, RuntimeError) as e:
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
-        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
-        raise CheckpointError(f"{path}: writing the checkpoint failed: {reason}") from e
-
-
-class _Sink:
-    """A file for ``torch.save`` that keeps the OSError of a failed write."""
-
-    def __init__(self, f) -> None:
-        self.f = f
-        self.error: OSError | None = None
-
-    def write(self, data) -> int:
-        try:
-            return self.f.write(data)
-        except OSError as e:
-            self.error = e
-            raise
-
-    def flush(self) -> None:
-        self.f.flush()
 
 
 def truncate_metrics(path: Path, step: int) -> None:
@@ -89,18 +40,25 @@ def truncate_metrics(path: Path, step: int) -> None:
 
 def save_checkpoint(learner, stream, config: Config, run_dir: Path) -> None:
     """The learner (models, optimisers, step), the data cursor, the bad pairs met
-    so far and torch's RNG."""
-    atomic_save(
-        {
-            "learner": learner.state_dict(),
-            "data_cursor": stream.cursor,
-            "skipped_pairs": stream.skipped,
-            "bad_pairs": stream.bad,
-            "config": to_dict(config),
-            "torch_rng": torch.get_rng_state(),
-        },
-        run_dir / CHECKPOINT,
-    )
+    so far and torch's RNG, written atomically: a write that fails midway (a full
+    disk, a folder made read-only) leaves the previous checkpoint as it was and
+    raises :class:`CheckpointError`."""
+    path = run_dir / CHECKPOINT
+    try:
+        save_atomic(
+            {
+                "learner": learner.state_dict(),
+                "data_cursor": stream.cursor,
+                "skipped_pairs": stream.skipped,
+                "bad_pairs": stream.bad,
+                "config": to_dict(config),
+                "torch_rng": torch.get_rng_state(),
+            },
+            path,
+        )
+    except (OSError, RuntimeError) as e:
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        raise CheckpointError(f"{path}: writing the checkpoint failed: {reason}") from e
 
 
 def read_checkpoint(path: Path, device="cpu") -> dict:

@@ -184,9 +184,9 @@ class PairEvaluator:
         self.est_cfg = eval_estimator_config(
             EstimatorConfig(name=cfg.estimator, ngransac_weights=cfg.ngransac_weights)
         )
-        self.guidance = None
+        self.ngransac = None
         if cfg.estimator == "ngransac":
-            self.guidance = load_ngransac(cfg.ngransac_weights).to(device).eval()
+            self.ngransac = load_ngransac(cfg.ngransac_weights).to(device).eval()
         self.datasets = []
         #: Folders that could not be opened (their listing is bad): index -> error.
         self.open_errors: dict[int, BadInputError] = {}
@@ -237,7 +237,7 @@ class PairEvaluator:
             return {
                 m.label: json_record(
                     evaluate_pair(
-                        pair, m, self.est_cfg, pair_rng(self.seed, index), self.guidance
+                        pair, m, self.est_cfg, pair_rng(self.seed, index), self.ngransac
                     )
                 )
                 for m in self.methods

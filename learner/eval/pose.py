@@ -35,19 +35,19 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from common.config import field_docs, from_namespace
+from common import flags
 from common.eval_spec import FORMATS, EvalConfig, check_config
 from common.evaluation import DETECTIONS
 from common.viz import plot_cumulative_errors, save_png
 from learner.dashboard import MODES, log_eval_results, resolve_mode
 from learner.dashboard_media import eval_match_pictures
 from learner.eval.report import (
-    add_feature_arguments,
     bad_input_report,
     error_panels,
+    feature_flags,
     markdown_table,
     skipped_table,
-    summarise,
+    summarize,
     write_report,
 )
 from rollout.evaluator import PairEvaluator
@@ -55,7 +55,7 @@ from rollout.pool import evaluate_pairs
 
 
 def run(cfg: EvalConfig) -> dict:
-    """Evaluate and summarise; returns the results.json content."""
+    """Evaluate and summarize; returns the results.json content."""
     check_config(cfg)
     evaluator = PairEvaluator(cfg)
     specs, methods, datasets = evaluator.specs, evaluator.methods, evaluator.datasets
@@ -87,7 +87,7 @@ def run(cfg: EvalConfig) -> dict:
     }
     out: dict = {"config": asdict(cfg), "methods": {}, "skipped": bad}
     for s, m in zip(specs, methods, strict=True):
-        out["methods"][m.label] = summarise(records[m.label], kinds)
+        out["methods"][m.label] = summarize(records[m.label], kinds)
         out["methods"][m.label].update(
             features=s.features, weights=s.weights, estimator=cfg.estimator
         )
@@ -153,40 +153,25 @@ and optionally given a layout (else detected from the files):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The ``rfp eval`` flags (one per :class:`EvalConfig` field)."""
-    docs = {k: v.replace("``", "") for k, v in field_docs(EvalConfig).items()}
+    """The ``rfp eval`` flags: one per :class:`EvalConfig` field."""
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = _HELP_EPILOG
-    a = parser.add_argument
-    a(
-        "--data",
-        action="append",
-        default=[],
-        metavar="[KIND:][FORMAT:]PATH",
-        help=docs["data"],
+    flags.add_arguments(
+        parser,
+        EvalConfig,
+        repeat=("data", "features"),
+        custom={
+            "data": {"metavar": "[KIND:][FORMAT:]PATH"},
+            "format": {"choices": FORMATS},
+            "detection": {"choices": DETECTIONS},
+            "wandb": {"choices": MODES},
+            **feature_flags(),
+        },
     )
-    a("--format", choices=FORMATS, help=docs["format"])
-    a("--vis-threshold", type=float, default=0.05, help=docs["vis_threshold"])
-    add_feature_arguments(a, docs)
-    a("--estimator", default="opencv-ransac", help=docs["estimator"])
-    a("--ngransac-weights", help=docs["ngransac_weights"])
-    a("--max-image-dim", type=int, help=docs["max_image_dim"])
-    a("--max-pairs", type=int, help=docs["max_pairs"])
-    a("--output", default="results.json", help=docs["output"])
-    a("--max-keypoints", type=int, default=2000, help=docs["max_keypoints"])
-    a("--nms-radius", type=int, default=4, help=docs["nms_radius"])
-    a("--detection", choices=DETECTIONS, default="paper", help=docs["detection"])
-    a("--seed", type=int, default=0, help=docs["seed"])
-    a("--device", default="auto", help=docs["device"])
-    a("--workers", type=int, default=0, help=docs["workers"])
-    a("--synthetic-pairs", type=int, default=16, help=docs["synthetic_pairs"])
-    a("--no-progress", dest="progress", action="store_false", help="no progress bar")
-    a("--skip-bad", action="store_true", help=docs["skip_bad"])
-    a("--wandb", choices=MODES, default="disabled", help=docs["wandb"])
 
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
     """The :class:`EvalConfig` of parsed ``rfp eval`` arguments (validated)."""
-    cfg = from_namespace(EvalConfig, args, tuples=("data", "features"))
+    cfg = flags.from_namespace(EvalConfig, args)
     check_config(cfg)
     return cfg

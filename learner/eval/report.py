@@ -8,12 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
+from common.atomic import write_text_atomic
 from common.metrics import mean_summary, scene_summary
 
 KINDS = ("outdoor", "indoor")
 
 
-def summarise(records: dict[str, list[dict]], kinds: dict[str, str]) -> dict:
+def summarize(records: dict[str, list[dict]], kinds: dict[str, str]) -> dict:
     """Per-scene summaries and the outdoor / indoor / all means of one method."""
     scenes = {}
     for scene, recs in records.items():
@@ -80,27 +81,22 @@ def write_report(path: Path, results: dict, table: str) -> None:
     print(table)
 
 
-def add_feature_arguments(add, docs: dict[str, str], extra_help: str = "") -> None:
-    """The methods flags of the evaluation stages: ``--features`` (alias
-    ``--method``, repeatable ``NAME[:WEIGHTS]``) and ``--weights``; ``add`` is the
-    parser's ``add_argument``, ``docs`` the config's field docs."""
-    add(
-        "--features",
-        "--method",
-        dest="features",
-        action="append",
-        default=[],
-        metavar="NAME[:WEIGHTS]",
-        help=docs["features"] + extra_help,
-    )
-    add("--weights", help=docs["weights"])
+def feature_flags(extra_help: str = "") -> dict[str, dict]:
+    """The methods flags of the evaluation stages, as :func:`common.flags.add_arguments`
+    customs: ``--features`` (alias ``--method``, repeatable ``NAME[:WEIGHTS]``)."""
+    return {
+        "features": {
+            "names": ["--features", "--method"],
+            "metavar": "NAME[:WEIGHTS]",
+            "help_extra": extra_help,
+        }
+    }
+
 
 
 def write_json(path: Path, results: dict) -> None:
     """results.json via a temporary file and a rename (never half written)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(results, indent=1, default=_json_default))
-    tmp.replace(path)
+    write_text_atomic(path, json.dumps(results, indent=1, default=_json_default))
 
 
 def _json_default(x):
