@@ -78,7 +78,7 @@ class Head:
 def head(tmp_path_factory):
     """One head for the module's tests (starting one takes a minute here)."""
     tmp_path = tmp_path_factory.mktemp("head")
-    port, dash = _free_port(), _free_port()
+    port, dash, agent = _free_port(), _free_port(), _free_port()
     temp = Path(f"/tmp/rfp-ray-{os.getpid()}-{port}")
     temp.mkdir(mode=0o700)
     token_path = temp / "auth_token"
@@ -106,6 +106,11 @@ def head(tmp_path_factory):
             "127.0.0.1",
             "--dashboard-port",
             str(dash),
+            # The job agent's HTTP port is 52365 unless told: any other Ray instance
+            # on the machine holding it leaves this head with "No available agent
+            # to submit job".
+            "--dashboard-agent-listen-port",
+            str(agent),
             "--temp-dir",
             str(temp),
             "--disable-usage-stats",
