@@ -40,7 +40,7 @@ import torch
 from tests.helpers.chaos import differing_steps
 from tests.helpers.configs import FAST
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.ray]
 
 ROOT = Path(__file__).resolve().parents[2]
 RAY = str(Path(sys.executable).with_name("ray"))
