@@ -11,9 +11,16 @@ markdown table beside it:
 3. the learner's cost per pair (forward, key points, MNN, match sampling,
    backward) at several image sizes, on the CPU and on the GPU when present;
 4. full training steps (``learner.step.train_step``) at paper settings with 1 and B
-   pairs, in-process and on the actors, next to the bound
-   ``9 B t_blackbox / actors + t_learner``;
-5. the paper's sequential loop (``learner.bench.reference``) on the same pairs.
+   pairs, in-process, on 1 and A actors and pipelined, next to the bound
+   ``9 B t_bb / A + B t_L`` and the machine's ceiling (plain processes on a step's
+   runs);
+5. the paper's sequential loop (``learner.bench.reference``) on the same pairs,
+   interleaved with section 4.
+
+Every ratio is paired (``learner.bench.paired``): its two sides alternate in short
+repetitions, and the headline gives the median of the per-repetition ratios with
+a bootstrap interval, the load average and a flag where the interval is wider than
+±10 %. The tables' times are absolute.
 
 Ray lives here and in ``rollout/actor.py`` only; the Ray-free parts are in
 ``learner.bench.parts`` and ``learner.bench.reference``.
@@ -23,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -35,6 +41,7 @@ from tqdm import tqdm
 from common.config import EstimatorConfig, from_namespace
 from common.system import flush_denormals, peak_rss_mb
 from learner.bench.config import BenchConfig, resolve
+from learner.bench.paired import load_average, paired_ratio
 from learner.bench.parts import (
     blackbox_cost,
     correspondence_task,
@@ -44,12 +51,7 @@ from learner.bench.parts import (
 )
 from learner.bench.processes import ProcessPool
 from learner.bench.report import headline, markdown, meta
-from learner.bench.steps import (
-    learner_section,
-    reference_section,
-    step_pairs,
-    step_section,
-)
+from learner.bench.steps import learner_section, step_pairs, step_section
 from rollout.actor import RolloutPool, free_cpus, start_ray, stop_ray
 
 #: The paper's seconds per step (one pair, 9 sequential runs, a K80 GPU).
@@ -65,14 +67,13 @@ def actor_counts(max_actors: int) -> list[int]:
     return [*counts, max_actors]
 
 
-def _load() -> float:
-    return float(os.getloadavg()[0])
-
-
 # ------------------------------------------------------------------ section 2
-def rollout_section(cfg: BenchConfig, counts: list[int], bar) -> tuple[dict, dict]:
-    """Throughput per actor count (pools alive together, timed call sets
-    interleaved) and the Ray overhead per call; returns the pools for section 4."""
+def rollout_section(
+    cfg: BenchConfig, counts: list[int], bar
+) -> tuple[dict, dict, dict]:
+    """Throughput per actor count and of plain processes (all pools alive together,
+    timed call sets interleaved) and the Ray overhead per call; returns the actor
+    pools and the plain-process pools for sections 4-5 (the caller closes both)."""
     ecfg = EstimatorConfig(name=cfg.throughput_estimator)
     pools = {n: RolloutPool(ecfg, n) for n in counts}
     runs = cfg.runs_per_actor * max(counts)
@@ -92,14 +93,9 @@ def rollout_section(cfg: BenchConfig, counts: list[int], bar) -> tuple[dict, dic
     for n, pool in pools.items():
         pool.run(tasks[:n])  # imports and first calls, untimed
     plain = {n: ProcessPool(ecfg, n) for n in counts}
-    try:
-        for n, pool in plain.items():
-            pool.run(tasks[:n])
-        out, pools = _timed_sets(cfg, counts, pools, plain, tasks, bar)
-    finally:
-        for pool in plain.values():
-            pool.close()
-    return out, pools
+    for n, pool in plain.items():
+        pool.run(tasks[:n])
+    return _timed_sets(cfg, counts, pools, plain, tasks, bar), pools, plain
 
 
 def _timed_sets(cfg, counts, pools, plain, tasks, bar) -> tuple[dict, dict]:
@@ -109,6 +105,7 @@ def _timed_sets(cfg, counts, pools, plain, tasks, bar) -> tuple[dict, dict]:
     cores = {n: [] for n in counts}
     run_times: dict[int, list[float]] = {n: [] for n in counts}
     overhead_in_sets = []
+    loads = []
     for rep in range(cfg.throughput_repeats):
         for n in counts if rep % 2 == 0 else counts[::-1]:
             bar.set_description(f"2 rollout: {n} actor(s)")
@@ -126,6 +123,7 @@ def _timed_sets(cfg, counts, pools, plain, tasks, bar) -> tuple[dict, dict]:
             # The same runs in plain processes right after: the hardware's share.
             plain_walls[n].append(plain[n].run(tasks))
             bar.update(1)
+        loads.append(load_average())
     plain_base = runs / float(np.median(plain_walls[counts[0]]))
     plain_rows = [
         {
@@ -187,8 +185,23 @@ def _timed_sets(cfg, counts, pools, plain, tasks, bar) -> tuple[dict, dict]:
         "ray_overhead_ms_per_call_in_sets": float(np.median(overhead_in_sets) * 1e3),
         "ray_overhead_fraction_of_run": overhead_ms / run_ms,
         "ray_overhead_fraction_of_step_chunk": overhead_ms / chunk_ms,
+        "load": loads,
     }
-    return out, pools
+    if 2 in walls:
+        # Paired per call set: 1 and 2 actors (and processes) ran one right after
+        # the other on the same runs.
+        actors = paired_ratio(walls[1], walls[2], loads)
+        machine = paired_ratio(plain_walls[1], plain_walls[2], loads)
+        out["paired"] = {
+            "speedup_2_over_1": actors,
+            "hardware_speedup_2_over_1": machine,
+            "speedup_over_hardware": paired_ratio(
+                np.divide(walls[1], walls[2]),
+                np.divide(plain_walls[1], plain_walls[2]),
+                loads,
+            ),
+        }
+    return out
 
 
 def _cpu_seconds(pids: list[int]) -> float | None:
@@ -217,8 +230,7 @@ def main(cfg: BenchConfig) -> Path:
         + cfg.throughput_repeats * len(counts)
         + 1
         + len(cfg.backbones) * len(sizes) * len(cfg.devices)
-        + 3 * len({1, cfg.step_batch})
-        + 1
+        + cfg.step_repeats
     )
     threads = torch.get_num_threads()
     if cfg.torch_threads is not None:
@@ -231,7 +243,7 @@ def main(cfg: BenchConfig) -> Path:
 
 
 def _run(cfg: BenchConfig, out_path: Path, counts, sizes, total: int) -> Path:
-    report: dict = {"meta": meta(cfg, counts, _load())}
+    report: dict = {"meta": meta(cfg, counts, load_average())}
     timing: dict[str, float] = {}
     loads: dict[str, float] = {}
     bar = tqdm(total=total, file=sys.stderr, disable=not cfg.progress, unit="item")
@@ -247,12 +259,12 @@ def _run(cfg: BenchConfig, out_path: Path, counts, sizes, total: int) -> Path:
                 )
                 bar.update(1)
     timing["blackbox"] = time.perf_counter() - t0
-    loads["blackbox"] = _load()
+    loads["blackbox"] = load_average()
 
     t0 = time.perf_counter()
     report["learner"] = learner_section(cfg, sizes, bar)
     timing["learner"] = time.perf_counter() - t0
-    loads["learner"] = _load()
+    loads["learner"] = load_average()
 
     free = free_cpus()
     if free is not None:
@@ -265,36 +277,34 @@ def _run(cfg: BenchConfig, out_path: Path, counts, sizes, total: int) -> Path:
     # Logical CPUs for all pools at once (only one pool works at a time), so that
     # actor counts can be interleaved; the physical cores are counts[-1].
     started = start_ray("local", num_cpus=sum(counts))
-    pools = {}
+    pools, plain = {}, {}
     try:
         t0 = time.perf_counter()
-        report["rollout"], pools = rollout_section(cfg, counts, bar)
+        report["rollout"], pools, plain = rollout_section(cfg, counts, bar)
         timing["rollout"] = time.perf_counter() - t0
-        loads["rollout"] = _load()
+        loads["rollout"] = load_average()
 
         t0 = time.perf_counter()
-        dataset = step_pairs(cfg)
-        report["step"] = step_section(cfg, pools[counts[-1]], counts[-1], dataset, bar)
+        steps = step_section(cfg, pools, plain, step_pairs(cfg), bar)
+        report["step"] = steps.pop("rows")
+        report["reference"] = steps.pop("reference")
+        report["paired_steps"] = steps
         # Sizing figures for deploy/README.md: memory per actor after real steps.
         report["rollout"]["actor_peak_rss_mb"] = [
             float(i["peak_rss_mb"]) for i in pools[counts[-1]].info()
         ]
         timing["step"] = time.perf_counter() - t0
-        loads["step"] = _load()
+        loads["step"] = load_average()
     finally:
-        for pool in pools.values():
+        for pool in [*plain.values(), *pools.values()]:
             pool.close()
         if started:
             stop_ray()
-    t0 = time.perf_counter()
-    report["reference"] = reference_section(cfg, dataset, bar)
-    timing["reference"] = time.perf_counter() - t0
-    loads["reference"] = _load()
     bar.close()
     report["meta"]["section_seconds"] = timing
     report["meta"]["load_by_section"] = loads
     report["meta"]["learner_peak_rss_mb"] = peak_rss_mb()
-    report["meta"]["load_after"] = _load()
+    report["meta"]["load_after"] = load_average()
     report.update(headline(report, counts, PAPER_STEP_S))
     out_path.write_text(json.dumps(report, indent=1))
     out_path.with_suffix(".md").write_text(markdown(report))

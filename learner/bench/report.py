@@ -11,6 +11,8 @@ import time
 import numpy as np
 import torch
 
+from learner.bench.paired import STABLE_WITHIN
+
 
 def _row(cells) -> str:
     return "| " + " | ".join(str(c) for c in cells) + " |"
@@ -45,43 +47,26 @@ def markdown(report: dict) -> str:
         "",
         "## Headline",
         "",
+        "Every ratio is paired: its two sides ran one after the other in each of "
+        "several short repetitions on the same inputs (the order reversed every "
+        "other repetition); the figure is the median of the per-repetition ratios, "
+        "with a 95 % bootstrap interval and the 1-minute load average read during "
+        f"the repetitions. A ratio whose interval reaches beyond ±{STABLE_WITHIN:.0%} "
+        "of its median is marked UNSTABLE: on this machine, now, it is not one "
+        "number.",
+        "",
         *_table(
-            ["figure", "value"],
+            ["figure", "median", "95 % interval", "repetitions", "load", "stability"],
             [
-                [
-                    "speed-up of 2 rollout actors over 1",
-                    _f(report["speedup_2_over_1"], 2),
-                ],
-                [
-                    "speed-up of 2 plain processes over 1 (no Ray: the machine)",
-                    _f(report["hardware_speedup_2_over_1"], 2),
-                ],
-                [
-                    "reference loop s/step over ours (B=1, actors)",
-                    _f(report["ratio_vs_reference_loop"], 2),
-                ],
-                [
-                    "reference loop s/pair over ours (B pairs, actors)",
-                    _f(report["ratio_vs_reference_loop_per_pair"], 2),
-                ],
-                [
-                    "our step (B pairs, actors) over its bound",
-                    _f(report["step_over_bound"], 2),
-                ],
-                [
-                    "pipelined (max_staleness 1): reference over ours, B=1 / "
-                    "per pair with B pairs",
-                    f"{_f(report['ratio_vs_reference_loop_pipelined'], 2)} / "
-                    f"{_f(report['ratio_vs_reference_loop_per_pair_pipelined'], 2)}",
-                ],
-                [
-                    "pipelined step (B pairs) over the sequential bound",
-                    _f(report["pipelined_step_over_bound"], 2),
-                ],
-                ["reference loop s/step", _f(report["reference_step_s"], 2)],
-                ["paper s/step (K80)", "1.5-2.1"],
+                [label, *_ratio_cells(report["ratios"].get(key))]
+                for key, label in HEADLINE
+                if key in report["ratios"]
             ],
         ),
+        "",
+        f"Absolute (the reference loop's own median): "
+        f"{_f(report['reference_step_s'], 2)} s per step; the paper's: 1.5-2.1 s "
+        "per step (K80 GPU).",
     ]
     out += ["", "## 1. Black-box cost per run (one thread)", ""]
     out += _table(
@@ -102,7 +87,7 @@ def markdown(report: dict) -> str:
     ro = report["rollout"]
     out += [
         "",
-        "## 2. Rollout throughput",
+        "## 2. Rollout throughput (absolute; ratios paired in the headline)",
         "",
         f"{ro['estimator']}, {ro['correspondences']} correspondences at "
         f"{ro['outlier_ratio']:.0%} outliers, {ro['runs_per_set']} runs per call set, "
@@ -158,7 +143,7 @@ def markdown(report: dict) -> str:
         + ", ".join(f"{m:.0f}" for m in ro.get("actor_peak_rss_mb", []))
         + f" MiB, learner process {meta.get('learner_peak_rss_mb', 0):.0f} MiB.",
         "",
-        "## 3. Learner cost per pair (ms)",
+        "## 3. Learner cost per pair (absolute ms)",
         "",
     ]
     out += _table(
@@ -190,7 +175,14 @@ def markdown(report: dict) -> str:
             for r in report["learner"]
         ],
     )
-    out += ["", "## 4. Training step at paper settings", ""]
+    out += [
+        "",
+        "## 4. Training step at paper settings (absolute; interleaved with section 5)",
+        "",
+        "Each row: the median over the repetitions of that arm alone (absolute "
+        "times, not paired; the headline's ratios are).",
+        "",
+    ]
     out += _table(
         [
             "mode",
@@ -203,7 +195,6 @@ def markdown(report: dict) -> str:
             "learner share",
             "forward / sampling / wait / backward s",
             "bound s",
-            "step/bound",
             "step/bound (parts as run)",
             "GT inliers",
         ],
@@ -222,7 +213,6 @@ def markdown(report: dict) -> str:
                     for k in ("forward", "sampling", "wait", "backward")
                 ),
                 _f(r["bound_s"], 2),
-                _f(r["step_over_bound"], 2),
                 _f(r["step_over_bound_own"], 2),
                 f"{r['gt_inlier_ratio']:.0%}",
             ]
@@ -241,14 +231,14 @@ def markdown(report: dict) -> str:
     )
     out += [
         "",
-        "Bound: 9 B t_bb / actors + t_learner, with the black-box time per run "
-        "t_bb and the learner's time (data, forward, sampling, backward, Adam) of "
-        "the in-process step of the same B (each part measured alone); "
+        "Bound: 9 B t_bb / A + B t_L, with the black-box time per run t_bb and "
+        "the learner's time per pair t_L (data, forward, sampling, backward, Adam) "
+        "of the in-process B-pair step of the same repetition (each part alone); "
         "'parts as run' takes both from the step itself (slowed where the actors "
         "and the learner share cores). Learner share: the learner's own time "
         "over the step; the rest is waiting for the black box. " + weights_note,
         "",
-        "## 5. Paper's sequential loop (same machine, same run)",
+        "## 5. Paper's sequential loop (absolute; interleaved with section 4)",
         "",
         f"{ref['step_s']:.2f} s per step (one pair, 9 sequential runs); "
         f"seconds per stage: {stages}.",
@@ -257,36 +247,77 @@ def markdown(report: dict) -> str:
     return "\n".join(out)
 
 
+#: Headline ratios in the order shown, with their labels (``ratios`` keys).
+HEADLINE = (
+    ("speedup_2_over_1", "black-box calls: 2 rollout actors over 1 (speed-up)"),
+    (
+        "hardware_speedup_2_over_1",
+        "black-box calls: 2 plain processes over 1 (no Ray: the machine's ceiling)",
+    ),
+    ("speedup_over_hardware", "black-box calls: actors' speed-up over the ceiling"),
+    (
+        "step_speedup_actors_over_1",
+        "whole steps (B pairs): A actors over 1 (speed-up)",
+    ),
+    (
+        "step_hardware_speedup_actors_over_1",
+        "the step's runs: A plain processes over 1 (the machine's ceiling)",
+    ),
+    ("step_speedup_over_ceiling", "whole steps: speed-up over the ceiling"),
+    (
+        "step_speedup_over_serial_ceiling",
+        "whole steps: speed-up over the ceiling with the learner in series",
+    ),
+    ("ratio_vs_reference_loop", "reference loop s/step over ours (B=1, actors)"),
+    (
+        "ratio_vs_reference_loop_per_pair",
+        "reference loop s/pair over ours (B pairs, actors)",
+    ),
+    (
+        "ratio_vs_reference_loop_per_pair_pipelined",
+        "reference loop s/pair over ours pipelined (max_staleness 1, B pairs)",
+    ),
+    ("step_over_bound", "our step (B pairs, actors) over its bound"),
+    ("pipelined_step_over_bound", "pipelined step (B pairs) over the bound"),
+    ("pipelined_over_synchronous", "pipelined step over the synchronous step"),
+)
+
+
+def _ratio_cells(r: dict | None) -> list[str]:
+    if r is None:
+        return ["n/a"] * 5
+    load = r["load"]
+    load_text = (
+        "n/a"
+        if load is None
+        else f"{load['median']:.1f} ({load['min']:.1f}-{load['max']:.1f})"
+    )
+    half = max(r["hi"] / r["median"] - 1, 1 - r["lo"] / r["median"])
+    stability = f"±{half:.0%}" if r["stable"] else f"UNSTABLE (±{half:.0%})"
+    return [
+        _f(r["median"], 2),
+        f"{r['lo']:.2f}-{r['hi']:.2f}",
+        str(r["repeats"]),
+        load_text,
+        stability,
+    ]
+
+
 def headline(report: dict, counts: list[int], paper_step_s) -> dict:
-    """The figures issue 7 asks for, from the sections."""
-    by_n = {r["actors"]: r for r in report["rollout"]["by_actors"]}
-    plain = {r["processes"]: r for r in report["rollout"]["plain_processes"]}
-    steps = {(r["mode"], r["batch_size"]): r for r in report["step"]}
-    B = max(b for _, b in steps)
-    ours_1 = steps[("distributed", 1)]
-    ours_b = steps[("distributed", B)]
-    piped_1 = steps.get(("distributed, pipelined", 1))
-    piped_b = steps.get(("distributed, pipelined", B))
-    ref = report["reference"]["step_s"]
+    """The headline: every paired ratio (``ratios``: median, interval, stability,
+    load) and, flat, each one's median under its own key."""
+    ratios = {
+        **report["rollout"].get("paired", {}),
+        **report["paired_steps"]["ratios"],
+    }
+    ours_b = next(r for r in report["step"] if r["arm"] == "ours_B")
     return {
-        "speedup_2_over_1": by_n[2]["speedup"] if 2 in by_n else None,
-        # Two plain processes (no Ray) on the same runs: the machine's ceiling.
-        "hardware_speedup_2_over_1": plain[2]["speedup"] if 2 in plain else None,
-        "ratio_vs_reference_loop": ref / ours_1["step_s"],
-        "ratio_vs_reference_loop_per_pair": ref / ours_b["per_pair_s"],
-        "step_over_bound": ours_b["step_over_bound"],
+        "ratios": ratios,
+        **{k: v["median"] for k, v in ratios.items()},
+        "unstable": sorted(k for k, v in ratios.items() if not v["stable"]),
         "step_backbone": ours_b.get("backbone"),
         "learner_share": ours_b["learner_share"],
-        # train.max_staleness = 1: the actors get the next step while the learner
-        # works, so a step can go below the sequential bound, towards its floor.
-        "ratio_vs_reference_loop_pipelined": ref / piped_1["step_s"]
-        if piped_1
-        else None,
-        "ratio_vs_reference_loop_per_pair_pipelined": ref / piped_b["per_pair_s"]
-        if piped_b
-        else None,
-        "pipelined_step_over_bound": piped_b["step_over_bound"] if piped_b else None,
-        "reference_step_s": ref,
+        "reference_step_s": report["reference"]["step_s"],
         "paper_step_s": list(paper_step_s),
         "actors": counts[-1],
     }

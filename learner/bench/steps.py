@@ -20,6 +20,7 @@ from common.data.synthetic import SyntheticDataset
 from common.models.registry import build_backbone
 from common.system import resolve_device
 from learner.bench.config import BenchConfig
+from learner.bench.paired import interleave, paired_ratio
 from learner.bench.parts import learner_cost, parse_size
 from learner.bench.reference import ReferenceLoop
 from learner.learner import Learner
@@ -74,115 +75,244 @@ def step_pairs(cfg: BenchConfig):
     return dataset
 
 
-def measure_steps(
-    cfg: BenchConfig, config: Config, dataset, blackbox, actors: int, warmup: bool
-):
-    """Median of timed ``train_step`` calls, with the bound. ``warmup``: one
-    untimed step first (once per process is enough: the one-off costs are the
-    allocator's and the kernels', not the learner object's)."""
-    device = resolve_device(config.train.device)
-    learner = Learner(config, build_backbone(config.model)[0], device)
-    stream = PairStream(dataset, cfg.seed)
-    pipeline = Pipeline() if config.train.max_staleness else None
-    if warmup or pipeline is not None:
-        # Pipelined: the untimed step also fills the pipeline (steady state).
-        train_step(config, learner, stream, blackbox, pipeline=pipeline)
-    steps = [
-        train_step(config, learner, stream, blackbox, pipeline=pipeline)
-        for _ in range(cfg.step_repeats)
-    ]
-    if pipeline is not None and pipeline.pending is not None:
-        for _, handle in pipeline.pending.inflight:
-            blackbox.gather(handle)  # nothing left on the actors for the next row
-    B = config.train.batch_size
-    runs = 9 * B  # n_X * n_M at the paper's settings
-    in_process = config.train.workers == 0
-    split = ("data", "forward", "sampling", "wait", "backward")
-    rows = []
-    for m in steps:
-        parts = {k: m[f"system/{k}_time"] for k in split}
+class Recorder:
+    """A black box that keeps the tasks it is given (the plain processes then run
+    exactly a step's runs)."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.stats = getattr(inner, "stats", None)
+        self.tasks: list = []
+
+    def submit(self, tasks):
+        self.tasks.extend(tasks)
+        return self.inner.submit(tasks)
+
+    def gather(self, handle):
+        return self.inner.gather(handle)
+
+
+SPLIT = ("data", "forward", "sampling", "wait", "backward")
+
+
+class StepArm:
+    """One configuration of ``train_step`` (its own learner and pair stream), one
+    timed step per call: ``{"step", "bb", "learner", "gt", *SPLIT}`` in seconds.
+
+    Pipelined (``max_staleness = 1``): an untimed step first fills the pipeline, so
+    the timed one gathers runs dispatched a step earlier and dispatches the next
+    step's, as in training; those are drained afterwards (untimed), so that the
+    next arm of the interleaving finds the actors idle.
+    """
+
+    def __init__(self, cfg: BenchConfig, config: Config, dataset, blackbox, actors):
+        self.config = config
+        self.blackbox = blackbox
+        self.actors = actors
+        device = resolve_device(config.train.device)
+        self.learner = Learner(config, build_backbone(config.model)[0], device)
+        self.stream = PairStream(dataset, cfg.seed)
+        self.pipeline = Pipeline() if config.train.max_staleness else None
+
+    def _step(self) -> dict:
+        return train_step(
+            self.config,
+            self.learner,
+            self.stream,
+            self.blackbox,
+            pipeline=self.pipeline,
+        )
+
+    def __call__(self) -> dict:
+        if self.pipeline is not None:
+            self._step()
+        m = self._step()
+        if self.pipeline is not None and self.pipeline.pending is not None:
+            for _, handle in self.pipeline.pending.inflight:
+                self.blackbox.gather(handle)
+            self.pipeline.pending = None
+        parts = {k: m[f"system/{k}_time"] for k in SPLIT}
         # The learner's own time; in-process the runs happen while it submits,
         # outside these parts, and a distributed step's submit (serialisation)
         # is Ray's cost, not the learner's.
         learner_s = sum(v for k, v in parts.items() if k != "wait")
-        rows.append(
-            {
-                "step": m["system/step_time"],
-                "bb": m["rollout/blackbox_time_mean"],
-                "learner": learner_s,
-                "gt": m["rollout/gt_inlier_ratio"],
-                **parts,
+        return {
+            "step": m["system/step_time"],
+            "bb": m["rollout/blackbox_time_mean"],
+            "learner": learner_s,
+            "gt": m["rollout/gt_inlier_ratio"],
+            **parts,
+        }
+
+
+def step_arms(cfg: BenchConfig, pools: dict, plain: dict, dataset) -> dict:
+    """The arms of the interleaved step section (all warmed up once, untimed).
+
+    ``reference``: the paper's loop, one pair; ``ours_1``: our step on the A actors,
+    one pair; ``ours_B`` the same with B pairs; ``ours_B_1actor``: B pairs on one
+    actor; ``in_process_B``: B pairs, the black box in the learner's process (the
+    bound's parts, each alone); ``pipelined_B``: B pairs, max_staleness 1;
+    ``plain_1``/``plain_A``: one B-pair step's runs in 1 and A plain processes
+    (the machine's ceiling for the actors).
+    """
+    A, B = max(pools), cfg.step_batch
+    step = dict(
+        ours_1=(1, A, 0),
+        ours_B=(B, A, 0),
+        in_process_B=(B, 0, 0),
+        pipelined_B=(B, A, 1),
+    )
+    if A > 1:
+        step["ours_B_1actor"] = (B, 1, 0)
+    arms: dict = {}
+    recorder = None
+    for name, (batch, workers, staleness) in step.items():
+        config = step_config(cfg, batch, workers, staleness)
+        if workers == 0:
+            blackbox = InProcessPool(config.estimator)
+        else:
+            blackbox = pools[workers]
+        if name == "ours_B":
+            blackbox = recorder = Recorder(blackbox)
+        arms[name] = StepArm(cfg, config, dataset, blackbox, max(workers, 1))
+    for arm in arms.values():
+        arm()  # one-off costs (allocator, kernels, first calls), untimed
+    tasks = list(recorder.tasks)
+    arms["ours_B"].blackbox = recorder.inner
+    config = step_config(cfg, 1, 0)
+    loop = ReferenceLoop(
+        config, build_backbone(config.model)[0], resolve_device(config.train.device)
+    )
+    counter = iter(range(1 << 30))
+
+    def reference() -> dict:
+        out = loop.step(dataset[next(counter) % len(dataset)])
+        return {"step": out.pop("step"), **out}
+
+    reference()
+    arms["reference"] = reference
+    if A > 1:
+        for n in (1, A):
+            plain[n].run(tasks)
+            arms[f"plain_{'A' if n == A else 1}"] = lambda p=plain[n]: {
+                "step": p.run(tasks)
             }
+    return arms
+
+
+def step_section(cfg: BenchConfig, pools: dict, plain: dict, dataset, bar) -> dict:
+    """Sections 4-5, interleaved: every arm of :func:`step_arms` once per
+    repetition (the order reversed every other one); per-arm medians for the
+    tables (absolute times) and the paired ratios of the headline."""
+    bar.set_description("4-5 steps: warm-up")
+    arms = step_arms(cfg, pools, plain, dataset)
+    A, B = max(pools), cfg.step_batch
+
+    def tick(rep: int) -> None:
+        bar.set_description(f"4-5 steps: repetition {rep + 1}/{cfg.step_repeats}")
+        bar.update(1)
+
+    res, loads = interleave(arms, cfg.step_repeats, tick)
+    step = {k: [r["step"] for r in v] for k, v in res.items()}
+    alone = res["in_process_B"]
+    # The bound 9 B t_bb / A + B t_L of each repetition, from the in-process step
+    # of the same repetition (black box and learner each alone).
+    t_bb = np.array([r["bb"] for r in alone])
+    t_L = np.array([r["learner"] for r in alone]) / B
+
+    def bound(batch: int, actors: int) -> np.ndarray:
+        return 9 * batch * t_bb / actors + batch * t_L
+
+    per_pair = np.asarray(step["ours_B"]) / B
+    ratios = {
+        "ratio_vs_reference_loop": paired_ratio(
+            step["reference"], step["ours_1"], loads
+        ),
+        "ratio_vs_reference_loop_per_pair": paired_ratio(
+            step["reference"], per_pair, loads
+        ),
+        "ratio_vs_reference_loop_per_pair_pipelined": paired_ratio(
+            step["reference"], np.asarray(step["pipelined_B"]) / B, loads
+        ),
+        "step_over_bound": paired_ratio(step["ours_B"], bound(B, A), loads),
+        "pipelined_step_over_bound": paired_ratio(
+            step["pipelined_B"], bound(B, A), loads
+        ),
+        "pipelined_over_synchronous": paired_ratio(
+            step["pipelined_B"], step["ours_B"], loads
+        ),
+    }
+    if A > 1:
+        speedup = np.asarray(step["ours_B_1actor"]) / np.asarray(step["ours_B"])
+        ceiling = np.asarray(step["plain_1"]) / np.asarray(step["plain_A"])
+        # With the learner in series with the runs (no overlap), the best a step
+        # can gain from A processes: Amdahl's law with this repetition's parts.
+        serial = B * t_L
+        amdahl = (serial + np.asarray(step["plain_1"])) / (
+            serial + np.asarray(step["plain_A"])
         )
-    med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
-    # With the parts as they ran in this step (slowed by sharing the cores).
-    bound_own = runs * med["bb"] / actors + med["learner"]
-    mode = "in-process" if in_process else "distributed"
+        ratios["step_speedup_actors_over_1"] = paired_ratio(
+            step["ours_B_1actor"], step["ours_B"], loads
+        )
+        ratios["step_hardware_speedup_actors_over_1"] = paired_ratio(
+            step["plain_1"], step["plain_A"], loads
+        )
+        ratios["step_speedup_over_ceiling"] = paired_ratio(speedup, ceiling, loads)
+        ratios["step_speedup_over_serial_ceiling"] = paired_ratio(
+            speedup, amdahl, loads
+        )
+    rows = []
+    modes = dict(
+        in_process_B=("in-process", B, 1),
+        ours_1=("distributed", 1, A),
+        ours_B=("distributed", B, A),
+        ours_B_1actor=("distributed", B, 1),
+        pipelined_B=("distributed, pipelined", B, A),
+    )
+    for name, (mode, batch, actors) in modes.items():
+        if name in res:
+            row = _row(mode, batch, actors, res[name], bound(batch, actors))
+            rows.append({"arm": name, "backbone": cfg.step_backbone, **row})
+    ref = res["reference"]
+    stages = sorted({k for s in ref for k in s} - {"step", "loss_mean"})
+    reference = {
+        "step_s": float(np.median(step["reference"])),
+        "step_times_s": step["reference"],
+        "stages_s": {k: float(np.median([s.get(k, 0.0) for s in ref])) for k in stages},
+    }
+    # Absolute wall seconds of one B-pair step's runs in 1 and A plain processes.
+    plain_rows = {k: step[k] for k in ("plain_1", "plain_A") if k in step}
     return {
-        "mode": mode + (", pipelined" if pipeline is not None else ""),
-        "backbone": config.model.backbone,
-        "batch_size": B,
+        "rows": rows,
+        "reference": reference,
+        "ratios": ratios,
+        "plain_s": plain_rows,
+        "runs_per_step": 9 * B,
+        "load": loads,
+    }
+
+
+def _row(mode, batch, actors, runs: list[dict], bound: np.ndarray) -> dict:
+    """One table row: per-arm medians (absolute seconds, each arm's own)."""
+    med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+    bound_own = 9 * batch * med["bb"] / actors + med["learner"]
+    return {
+        "mode": mode,
+        "batch_size": batch,
         "actors": actors,
         "step_s": med["step"],
-        "step_times_s": [r["step"] for r in rows],
-        "per_pair_s": med["step"] / B,
+        "step_times_s": [r["step"] for r in runs],
+        # Per repetition, for the paired ratios (and their check).
+        "repetitions": [{k: r[k] for k in ("step", "bb", "learner")} for r in runs],
+        "per_pair_s": med["step"] / batch,
         "blackbox_run_ms": med["bb"] * 1e3,
         "learner_s": med["learner"],
         # What the issue asks of the default step: is it black-box bound? The
         # learner's own share of the step; the rest is waiting for the actors.
         "learner_share": med["learner"] / med["step"],
-        "split_s": {k: med[k] for k in split},
+        "split_s": {k: med[k] for k in SPLIT},
+        "bound_s": float(np.median(bound)),
         "bound_own_s": bound_own,
         "step_over_bound_own": med["step"] / bound_own,
         "gt_inlier_ratio": med["gt"],
-    }
-
-
-def step_section(cfg: BenchConfig, pool, actors: int, dataset, bar) -> list[dict]:
-    """In-process and distributed steps for B = 1 and ``cfg.step_batch``.
-
-    The bound of both rows of a batch size is ``9 B t_bb / actors + t_learner``
-    with the parts measured alone: black-box time per run and learner time of the
-    in-process step (nothing else runs then).
-    """
-    rows = []
-    for batch in sorted({1, cfg.step_batch}):
-        alone = None
-        for workers, staleness in ((0, 0), (actors, 0), (actors, 1)):
-            mode = "in-process" if workers == 0 else f"{actors} actors"
-            mode += ", pipelined" if staleness else ""
-            bar.set_description(f"4 step: B={batch}, {mode}")
-            config = step_config(cfg, batch, workers, staleness)
-            blackbox = InProcessPool(config.estimator) if workers == 0 else pool
-            row = measure_steps(
-                cfg, config, dataset, blackbox, max(workers, 1), warmup=not rows
-            )
-            alone = alone or row
-            row["bound_s"] = (
-                9 * batch * alone["blackbox_run_ms"] / 1e3 / row["actors"]
-                + alone["learner_s"]
-            )
-            row["step_over_bound"] = row["step_s"] / row["bound_s"]
-            rows.append(row)
-            bar.update(1)
-    return rows
-
-
-def reference_section(cfg: BenchConfig, dataset, bar) -> dict:
-    bar.set_description("5 reference loop")
-    config = step_config(cfg, 1, 0)
-    device = resolve_device(config.train.device)
-    loop = ReferenceLoop(config, build_backbone(config.model)[0], device)
-    loop.step(dataset[0])  # warm-up
-    steps = [
-        loop.step(dataset[(i + 1) % len(dataset)]) for i in range(cfg.step_repeats)
-    ]
-    bar.update(1)
-    stages = sorted({k for s in steps for k in s} - {"step", "loss_mean"})
-    return {
-        "step_s": float(np.median([s["step"] for s in steps])),
-        "step_times_s": [s["step"] for s in steps],
-        "stages_s": {
-            k: float(np.median([s.get(k, 0.0) for s in steps])) for k in stages
-        },
     }

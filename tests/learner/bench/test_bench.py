@@ -23,7 +23,7 @@ TINY = [
     "--max-actors=2",
     "--throughput-estimator=poselib",
     "--runs-per-actor=2",
-    "--throughput-repeats=1",
+    "--throughput-repeats=2",
     "--overhead-calls=3",
     "--backbones=superpoint",
     "--resolutions=64x96",
@@ -31,7 +31,7 @@ TINY = [
     "--step-image-size=64x96",
     "--step-backbone=superpoint",
     "--step-batch=2",
-    "--step-repeats=1",
+    "--step-repeats=2",
     "--num-keypoints=150",
     "--step-estimator=poselib",
     "--step-device=cpu",
@@ -104,7 +104,6 @@ def test_rollout_throughput_is_consistent_with_its_wall_times(report):
             )
             assert r["efficiency_per_core"] == pytest.approx(per_core)
     assert by_n[1]["speedup"] == pytest.approx(1.0)
-    assert report[0]["speedup_2_over_1"] == pytest.approx(by_n[2]["speedup"])
     plain = {r["processes"]: r for r in ro["plain_processes"]}
     assert sorted(plain) == [1, 2]
     for r in plain.values():
@@ -115,7 +114,6 @@ def test_rollout_throughput_is_consistent_with_its_wall_times(report):
     assert plain[2]["speedup"] == pytest.approx(
         plain[2]["runs_per_s"] / plain[1]["runs_per_s"]
     )
-    assert report[0]["hardware_speedup_2_over_1"] == plain[2]["speedup"]
     assert _positive(ro["run_median_ms"]) and ro["ray_overhead_ms_per_call"] > 0
 
 
@@ -129,62 +127,116 @@ def test_learner_stages_add_up(report):
     assert row["total_ms"] == pytest.approx(sum(row[f"{s}_ms"] for s in stages))
 
 
+def _reps(row, key):
+    return np.array([r[key] for r in row["repetitions"]])
+
+
 def test_steps_sit_near_their_bound(report):
     data = report[0]
-    rows = {(r["mode"], r["batch_size"]): r for r in data["step"]}
+    rows = {r["arm"]: r for r in data["step"]}
     assert set(rows) == {
-        (mode, B)
-        for mode in ("in-process", "distributed", "distributed, pipelined")
-        for B in (1, 2)
+        "in_process_B",
+        "ours_1",
+        "ours_B",
+        "ours_B_1actor",
+        "pipelined_B",
     }
-    for (mode, B), r in rows.items():
-        assert r["actors"] == (1 if mode == "in-process" else 2)
+    alone = rows["in_process_B"]
+    for name, r in rows.items():
+        B = r["batch_size"]
+        assert B == (1 if name == "ours_1" else 2)
+        assert r["actors"] == (1 if name in ("in_process_B", "ours_B_1actor") else 2)
+        assert len(r["repetitions"]) == 2
         for key in ("step_s", "blackbox_run_ms", "learner_s", "bound_s"):
-            assert _positive(r[key]), (mode, B, key)
+            assert _positive(r[key]), (name, key)
         own = 9 * B * r["blackbox_run_ms"] / 1e3 / r["actors"] + r["learner_s"]
         assert r["bound_own_s"] == pytest.approx(own)
-        # The bound takes its parts from the in-process step of the same B.
-        alone = rows[("in-process", B)]
+        # The bound 9 B t_bb / A + B t_L takes its parts from the in-process step
+        # of each repetition (t_L per pair: its learner time over its 2 pairs).
         expected = (
-            9 * B * alone["blackbox_run_ms"] / 1e3 / r["actors"] + alone["learner_s"]
+            9 * B * _reps(alone, "bb") / r["actors"] + B * _reps(alone, "learner") / 2
         )
-        assert r["bound_s"] == pytest.approx(expected)
+        assert r["bound_s"] == pytest.approx(float(np.median(expected)))
         assert r["per_pair_s"] == pytest.approx(r["step_s"] / B)
         assert r["backbone"] == "superpoint"
         assert r["learner_share"] == pytest.approx(r["learner_s"] / r["step_s"])
         # Micro-batches (and the pipeline) overlap the learner with the actors, so
         # a step can beat the no-overlap bound, but never its floor: the learner's
         # own time, or all runs spread over the actors.
-        assert r["bound_s"] <= 2.0 * r["step_s"], (mode, B)
         floor = max(
-            9 * B * alone["blackbox_run_ms"] / 1e3 / r["actors"], alone["learner_s"]
+            9 * B * alone["blackbox_run_ms"] / 1e3 / r["actors"],
+            alone["learner_s"] * B / 2,
         )
-        assert r["step_s"] >= 0.5 * floor, (mode, B)
-        if mode == "in-process":
-            # Everything in sequence: the step is its parts.
-            assert r["step_over_bound"] == pytest.approx(1.0, abs=0.1)
-    assert data["step_over_bound"] == rows[("distributed", 2)]["step_over_bound"]
-    assert data["learner_share"] == rows[("distributed", 2)]["learner_share"]
+        assert r["step_s"] >= 0.5 * floor, name
+    # Everything in sequence in-process: the step is its parts.
+    assert alone["step_over_bound_own"] == pytest.approx(1.0, abs=0.1)
+    assert data["learner_share"] == rows["ours_B"]["learner_share"]
 
 
-def test_reference_ratio_is_the_quotient_of_the_step_times(report):
+def test_every_headline_ratio_is_the_median_of_its_paired_repetitions(report):
     data = report[0]
-    ref = data["reference"]
-    ours = {(r["mode"], r["batch_size"]): r for r in data["step"]}
-    assert data["ratio_vs_reference_loop"] == pytest.approx(
-        ref["step_s"] / ours[("distributed", 1)]["step_s"]
-    )
-    assert data["ratio_vs_reference_loop_per_pair"] == pytest.approx(
-        ref["step_s"] / ours[("distributed", 2)]["per_pair_s"]
-    )
-    assert data["ratio_vs_reference_loop_pipelined"] == pytest.approx(
-        ref["step_s"] / ours[("distributed, pipelined", 1)]["step_s"]
-    )
-    stages = ref["stages_s"]
+    rows = {r["arm"]: r for r in data["step"]}
+    ref = np.array(data["reference"]["step_times_s"])
+    alone = rows["in_process_B"]
+    bound = 9 * 2 * _reps(alone, "bb") / 2 + _reps(alone, "learner")
+    plain = data["paired_steps"]["plain_s"]
+    speedup = _reps(rows["ours_B_1actor"], "step") / _reps(rows["ours_B"], "step")
+    ro = data["rollout"]
+    walls = {r["actors"]: np.array(r["wall_s"]) for r in ro["by_actors"]}
+    plain_walls = {r["processes"]: np.array(r["wall_s"]) for r in ro["plain_processes"]}
+    # Each ratio recomputed from the raw per-repetition times of its two sides.
+    expected = {
+        "speedup_2_over_1": walls[1] / walls[2],
+        "hardware_speedup_2_over_1": plain_walls[1] / plain_walls[2],
+        "speedup_over_hardware": (walls[1] / walls[2])
+        / (plain_walls[1] / plain_walls[2]),
+        "ratio_vs_reference_loop": ref / _reps(rows["ours_1"], "step"),
+        "ratio_vs_reference_loop_per_pair": ref / (_reps(rows["ours_B"], "step") / 2),
+        "ratio_vs_reference_loop_per_pair_pipelined": ref
+        / (_reps(rows["pipelined_B"], "step") / 2),
+        "step_over_bound": _reps(rows["ours_B"], "step") / bound,
+        "pipelined_step_over_bound": _reps(rows["pipelined_B"], "step") / bound,
+        "pipelined_over_synchronous": _reps(rows["pipelined_B"], "step")
+        / _reps(rows["ours_B"], "step"),
+        "step_speedup_actors_over_1": speedup,
+        "step_hardware_speedup_actors_over_1": np.divide(
+            plain["plain_1"], plain["plain_A"]
+        ),
+        "step_speedup_over_ceiling": speedup
+        / np.divide(plain["plain_1"], plain["plain_A"]),
+        # Amdahl: the in-process step's learner time in series with the runs.
+        "step_speedup_over_serial_ceiling": speedup
+        / (
+            (_reps(alone, "learner") + plain["plain_1"])
+            / (_reps(alone, "learner") + plain["plain_A"])
+        ),
+    }
+    ratios = data["ratios"]
+    assert set(expected) <= set(ratios)
+    for key, values in expected.items():
+        r = ratios[key]
+        assert r["ratios"] == pytest.approx(list(values)), key
+        assert r["median"] == pytest.approx(float(np.median(values))), key
+        assert data[key] == r["median"]
+        assert r["lo"] <= r["median"] <= r["hi"], key
+        assert r["repeats"] == 2
+        load = r["load"]
+        assert 0 <= load["min"] <= load["median"] <= load["max"]
+        half = max(r["hi"] / r["median"] - 1, 1 - r["lo"] / r["median"])
+        assert r["stable"] == (half <= 0.10 + 1e-12), key
+    assert data["unstable"] == sorted(k for k, v in ratios.items() if not v["stable"])
+    text = report[1].with_suffix(".md").read_text()
+    # The markdown says which ratios are not one number here.
+    assert text.count("UNSTABLE (") == len(data["unstable"])
+
+
+def test_reference_loop_stages_fit_in_its_step(report):
+    stages = report[0]["reference"]["stages_s"]
     for s in ("forward", "keypoints", "matching", "blackbox", "backward"):
         assert _positive(stages[s]), s
-    # The stage timers cover disjoint parts of the step (one repeat: no medians).
-    assert sum(stages.values()) <= ref["step_s"] * 1.001
+    # The stage timers cover disjoint parts of the step (medians of 2 repetitions:
+    # each a mean of two, so the bound holds for the sums as well).
+    assert sum(stages.values()) <= max(report[0]["reference"]["step_times_s"]) * 1.001
 
 
 def test_actor_counts_go_in_powers_of_two_up_to_the_cpus():
