@@ -47,7 +47,8 @@ class BenchConfig:
     """Section 2: runs per actor per timed call set; None: 6 quick, 18 full."""
     throughput_repeats: int | None = None
     """Section 2: timed call sets per actor count (interleaved between counts, so
-    drifting load hits all alike); None: 3 quick, 5 full."""
+    drifting load hits all alike; each set one repetition of the paired ratios);
+    None: 7 quick, 9 full."""
     overhead_calls: int = 30
     """Section 2: one-run calls timed for the Ray overhead per call."""
     backbones: tuple[str, ...] | None = None
@@ -73,16 +74,18 @@ class BenchConfig:
     step_batch: int | None = None
     """Section 4: the larger batch B (pairs per step); None: 2 quick, 4 full."""
     step_repeats: int | None = None
-    """Sections 4-5: timed steps per configuration (after one warm-up step);
-    None: 2 quick, 5 full."""
+    """Sections 4-5: repetitions of the interleaving (one timed step of every
+    configuration each, after one warm-up round); None: 5 quick, 7 full."""
     num_keypoints: int = 600
     """Sections 3-5: key points drawn per image (the paper's 600)."""
     step_device: str = "auto"
     """Sections 4-5: learner device (auto: cuda when present)."""
     torch_threads: int | None = None
     """Torch intra-op threads of the learner process while benchmarking (restored
-    after); None keeps torch's default. On a machine shared with other work, 1
-    avoids the collapse of torch's thread pool when its threads are preempted."""
+    after); None: as ``rfp train`` with ``max_actors`` local actors, the CPUs the
+    actors leave (at least 1). On a loaded 2-core machine torch's default of 2
+    threads made XFeat's learner 10-15x slower (its pool collapses when a thread is
+    preempted), so the default step must be timed as it trains."""
     seed: int = 0
     """Seed of scenes, pairs and sampling."""
     progress: bool = True
@@ -92,24 +95,24 @@ class BenchConfig:
 QUICK = dict(
     blackbox_repeats=3,
     runs_per_actor=6,
-    throughput_repeats=3,
+    throughput_repeats=7,
     backbones=("superpoint", "xfeat"),
     resolutions=("240x320", "480x640"),
     learner_repeats=2,
     step_image_size="240x320",
     step_batch=2,
-    step_repeats=2,
+    step_repeats=5,
 )
 FULL = dict(
     blackbox_repeats=9,
     runs_per_actor=18,
-    throughput_repeats=5,
+    throughput_repeats=9,
     backbones=("superpoint", "disk", "xfeat"),
     resolutions=("240x320", "480x640", "768x1024"),
     learner_repeats=5,
     step_image_size="480x640",
     step_batch=4,
-    step_repeats=5,
+    step_repeats=7,
 )
 
 
@@ -119,6 +122,10 @@ def resolve(cfg: BenchConfig) -> BenchConfig:
     filled = {k: v for k, v in preset.items() if getattr(cfg, k) is None}
     if cfg.max_actors is None:
         filled["max_actors"] = len(os.sched_getaffinity(0))
+    if cfg.torch_threads is None:
+        # As rfp train's Runtime does for a local instance (rollout.pool).
+        actors = filled.get("max_actors", cfg.max_actors)
+        filled["torch_threads"] = max(1, (os.cpu_count() or 1) - actors)
     if cfg.devices is None:
         filled["devices"] = ("cpu", "cuda") if torch.cuda.is_available() else ("cpu",)
     cfg = dataclasses.replace(cfg, **filled)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -253,6 +254,9 @@ def test_quick_mode_fills_its_preset_and_keeps_explicit_values():
     assert quick.backbones == ("superpoint", "xfeat")
     assert quick.step_backbone == "xfeat" and quick.step_weights is None
     assert quick.step_batch == 2
+    # Torch threads as rfp train leaves the learner beside its local actors.
+    assert quick.torch_threads == max(1, os.cpu_count() - quick.max_actors)
+    assert resolve(BenchConfig(torch_threads=3)).torch_threads == 3
     full = resolve(BenchConfig(learner_repeats=1))
     assert "768x1024" in full.resolutions and full.learner_repeats == 1
     with pytest.raises(ValueError, match="image size '12'"):
