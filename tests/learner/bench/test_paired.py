@@ -73,3 +73,45 @@ def test_interleave_alternates_the_order_and_reads_the_load():
     assert calls == ["a", "b", "b", "a", "a", "b"]
     assert results == {"a": [1, 1, 1], "b": [2, 2, 2]}
     assert len(loads) == 3 and all(x >= 0 for x in loads)
+
+
+def _report(**medians):
+    return {
+        "ratios": {
+            k: {
+                "median": v,
+                "lo": v * 0.95,
+                "hi": v * 1.05,
+                "stable": True,
+                "load": {"median": 2.0, "min": 1.0, "max": 3.0},
+            }
+            for k, v in medians.items()
+        }
+    }
+
+
+def test_stability_compares_runs_against_their_median(tmp_path, capsys):
+    from learner.bench.stability import agreement, compare, main
+
+    # Median 2.0; 1.8 and 2.3 lie 10 % and 15 % from it.
+    assert agreement([2.0, 1.8, 2.3]) == pytest.approx(
+        {"median": 2.0, "spread": 0.15, "agree": False}
+    )
+    assert agreement([2.0, 1.9, 2.1])["agree"] is True
+    runs = [
+        _report(speedup_2_over_1=1.9, step_over_bound=1.0),
+        _report(speedup_2_over_1=1.8, step_over_bound=1.3),
+        _report(speedup_2_over_1=1.85),
+    ]
+    rows = compare(runs)
+    # Only the ratios every run reports.
+    assert [r["key"] for r in rows] == ["speedup_2_over_1"]
+    assert rows[0]["agree"] is True
+    paths = []
+    for i, r in enumerate(runs[:2]):
+        paths.append(tmp_path / f"{i}.json")
+        paths[-1].write_text(__import__("json").dumps(r))
+    # step_over_bound: 1.0 and 1.3 around their median 1.15, 13 % off: not within.
+    assert main([str(p) for p in paths]) == 1
+    out = capsys.readouterr().out
+    assert "NOT within ±10% (±13%)" in out and "| 1.90 [" in out and "(2.0)" in out
