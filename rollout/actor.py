@@ -169,6 +169,11 @@ def start_ray(address: str | None, num_cpus: int) -> bool:
             _temp_dir=str(folder),
             configure_logging=False,
             log_to_driver=False,
+            # Ray starts its workers at niceness 15. On a machine shared with
+            # other work that starved the actors (a run took 4x its in-process
+            # time, 2 actors ran slower than 1: rfp bench, issue 18) while the
+            # learner and everything else ran at 0; the actors are the training.
+            _system_config={"worker_niceness": 0},
         )
     except BaseException:
         _release_local_auth()

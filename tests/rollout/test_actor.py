@@ -51,6 +51,17 @@ def test_pool_matches_in_process_results_in_order(ray_local):
         assert r.loss == pytest.approx(e.loss, abs=1e-9)
 
 
+def test_actors_run_at_the_drivers_priority(ray_local):
+    """Ray's default niceness of 15 starves the actors behind any other work on a
+    shared machine; the local instance starts them at the driver's."""
+    pool = RolloutPool(EstimatorConfig(name="opencv-ransac"), 1)
+    try:
+        nice = [psutil.Process(pid).nice() for pid in pool.pids]
+    finally:
+        pool.close()
+    assert nice == [psutil.Process().nice()]
+
+
 def test_busy_time_adds_up_over_the_gathers_of_a_step(ray_local):
     """A step gathers once per micro-batch: its busy time is all of them, as each
     actor counts its own (utilisation read from the last gather alone was half
