@@ -99,16 +99,22 @@ class StepArm:
     """One configuration of ``train_step`` (its own learner and pair stream), one
     timed step per call: ``{"step", "bb", "learner", "gt", *SPLIT}`` in seconds.
 
-    Pipelined (``max_staleness = 1``): an untimed step first fills the pipeline, so
-    the timed one gathers runs dispatched a step earlier and dispatches the next
-    step's, as in training; those are drained afterwards (untimed), so that the
-    next arm of the interleaving finds the actors idle.
+    Call ``i`` steps on the pairs at stream position ``(i + 1) * stride`` (the same
+    pairs for every arm of a repetition; ``stride`` is the largest batch).
+    Pipelined (``max_staleness = 1``): an untimed step on the batch before fills
+    the pipeline, so the timed one gathers runs dispatched a step earlier and
+    dispatches the next step's, as in training; those are drained afterwards
+    (untimed), so that the next arm of the interleaving finds the actors idle.
     """
 
-    def __init__(self, cfg: BenchConfig, config: Config, dataset, blackbox, actors):
+    def __init__(
+        self, cfg: BenchConfig, config: Config, dataset, blackbox, actors, stride
+    ):
         self.config = config
         self.blackbox = blackbox
         self.actors = actors
+        self.stride = stride
+        self.calls = 0
         device = resolve_device(config.train.device)
         self.learner = Learner(config, build_backbone(config.model)[0], device)
         self.stream = PairStream(dataset, cfg.seed)
@@ -124,7 +130,10 @@ class StepArm:
         )
 
     def __call__(self) -> dict:
+        self.calls += 1
+        self.stream.cursor = self.calls * self.stride
         if self.pipeline is not None:
+            self.stream.cursor -= self.config.train.batch_size
             self._step()
         m = self._step()
         if self.pipeline is not None and self.pipeline.pending is not None:
@@ -146,7 +155,7 @@ class StepArm:
 
 
 def step_arms(cfg: BenchConfig, pools: dict, plain: dict, dataset) -> dict:
-    """The arms of the interleaved step section (all warmed up once, untimed).
+    """The arms of the interleaved step section.
 
     ``reference``: the paper's loop, one pair; ``ours_1``: our step on the A actors,
     one pair; ``ours_B`` the same with B pairs; ``ours_B_1actor``: B pairs on one
@@ -174,26 +183,33 @@ def step_arms(cfg: BenchConfig, pools: dict, plain: dict, dataset) -> dict:
             blackbox = pools[workers]
         if name == "ours_B":
             blackbox = recorder = Recorder(blackbox)
-        arms[name] = StepArm(cfg, config, dataset, blackbox, max(workers, 1))
-    for arm in arms.values():
-        arm()  # one-off costs (allocator, kernels, first calls), untimed
+        arms[name] = StepArm(cfg, config, dataset, blackbox, max(workers, 1), B)
+    # One untimed step pays the process's one-off costs (allocator, kernels; the
+    # pools and plain processes had their first calls in section 2) and gives
+    # the runs of one B-pair step for the plain processes.
+    arms["ours_B"]()
+    arms["ours_B"].calls = 0
     tasks = list(recorder.tasks)
     arms["ours_B"].blackbox = recorder.inner
     config = step_config(cfg, 1, 0)
     loop = ReferenceLoop(
         config, build_backbone(config.model)[0], resolve_device(config.train.device)
     )
-    counter = iter(range(1 << 30))
+    stream = PairStream(dataset, cfg.seed)
+
+    calls = [0]
 
     def reference() -> dict:
-        out = loop.step(dataset[next(counter) % len(dataset)])
+        # The first pair of the repetition's batch, as ``ours_1`` steps on.
+        calls[0] += 1
+        stream.cursor = calls[0] * B
+        (pair,), _ = stream.next_batch(1)
+        out = loop.step(pair)
         return {"step": out.pop("step"), **out}
 
-    reference()
     arms["reference"] = reference
     if A > 1:
         for n in (1, A):
-            plain[n].run(tasks)
             arms[f"plain_{'A' if n == A else 1}"] = lambda p=plain[n]: {
                 "step": p.run(tasks)
             }
