@@ -67,6 +67,8 @@ def markdown(report: dict) -> str:
         f"Absolute (the reference loop's own median): "
         f"{_f(report['reference_step_s'], 2)} s per step; the paper's: 1.5-2.1 s "
         "per step (K80 GPU).",
+        "",
+        _default_step(report),
     ]
     out += ["", "## 1. Black-box cost per run (one thread)", ""]
     out += _table(
@@ -281,6 +283,18 @@ HEADLINE = (
     ("pipelined_step_over_bound", "pipelined step (B pairs) over the bound"),
     ("pipelined_over_synchronous", "pipelined step over the synchronous step"),
 )
+
+
+def _default_step(report: dict) -> str:
+    """The split of the step ``rfp train`` runs by default (B pairs, A actors)."""
+    r = next(r for r in report["step"] if r["arm"] == "ours_B")
+    return (
+        f"The default training step ({r['backbone']}, B={r['batch_size']}, "
+        f"{r['actors']} actors; absolute medians): {_f(r['step_s'], 2)} s, of which "
+        f"the learner {_f(r['learner_s'], 2)} s ({r['learner_share']:.0%}) and "
+        f"waiting for the actors {_f(r['split_s']['wait'], 2)} s; a black-box run "
+        f"{_f(r['blackbox_run_ms'], 0)} ms in an actor."
+    )
 
 
 def _ratio_cells(r: dict | None) -> list[str]:

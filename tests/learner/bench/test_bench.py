@@ -172,6 +172,14 @@ def test_steps_sit_near_their_bound(report):
     # Everything in sequence in-process: the step is its parts.
     assert alone["step_over_bound_own"] == pytest.approx(1.0, abs=0.1)
     assert data["learner_share"] == rows["ours_B"]["learner_share"]
+    ours = rows["ours_B"]
+    text = report[1].with_suffix(".md").read_text()
+    # The default step's split, as the issue asks: learner and waiting.
+    assert (
+        f"{ours['step_s']:.2f} s, of which the learner {ours['learner_s']:.2f} s"
+        in text
+    )
+    assert f"waiting for the actors {ours['split_s']['wait']:.2f} s" in text
 
 
 def test_every_headline_ratio_is_the_median_of_its_paired_repetitions(report):
