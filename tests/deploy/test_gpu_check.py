@@ -46,6 +46,7 @@ def test_bad_arguments_name_the_flag(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_dry_run_measures_every_backbone_and_a_short_training(tmp_path, ray_local):
     out = main(
         [

@@ -53,6 +53,7 @@ def report(tmp_path_factory, ray_local):
     return json.loads(out.read_text()), out
 
 
+@pytest.mark.slow
 def test_report_has_every_section_and_headline(report):
     data, out = report
     for key in ("meta", "blackbox", "rollout", "learner", "step", "reference"):
@@ -72,6 +73,7 @@ def test_report_has_every_section_and_headline(report):
     assert f"{data['speedup_2_over_1']:.2f}" in text
 
 
+@pytest.mark.slow
 def test_blackbox_rows_cover_the_grid_with_ordered_statistics(report):
     rows = report[0]["blackbox"]
     assert [(r["estimator"], r["correspondences"]) for r in rows] == [
@@ -85,6 +87,7 @@ def test_blackbox_rows_cover_the_grid_with_ordered_statistics(report):
         assert r["failure_rate"] == 0.0
 
 
+@pytest.mark.slow
 def test_rollout_throughput_is_consistent_with_its_wall_times(report):
     ro = report[0]["rollout"]
     by_n = {r["actors"]: r for r in ro["by_actors"]}
@@ -118,6 +121,7 @@ def test_rollout_throughput_is_consistent_with_its_wall_times(report):
     assert _positive(ro["run_median_ms"]) and ro["ray_overhead_ms_per_call"] > 0
 
 
+@pytest.mark.slow
 def test_learner_stages_add_up(report):
     (row,) = report[0]["learner"]
     assert (row["backbone"], row["height"], row["width"]) == ("superpoint", 64, 96)
@@ -132,6 +136,7 @@ def _reps(row, key):
     return np.array([r[key] for r in row["repetitions"]])
 
 
+@pytest.mark.slow
 def test_steps_sit_near_their_bound(report):
     data = report[0]
     rows = {r["arm"]: r for r in data["step"]}
@@ -182,6 +187,7 @@ def test_steps_sit_near_their_bound(report):
     assert f"waiting for the actors {ours['split_s']['wait']:.2f} s" in text
 
 
+@pytest.mark.slow
 def test_every_headline_ratio_is_the_median_of_its_paired_repetitions(report):
     data = report[0]
     rows = {r["arm"]: r for r in data["step"]}
@@ -239,6 +245,7 @@ def test_every_headline_ratio_is_the_median_of_its_paired_repetitions(report):
     assert text.count("UNSTABLE (") == len(data["unstable"])
 
 
+@pytest.mark.slow
 def test_reference_loop_stages_fit_in_its_step(report):
     stages = report[0]["reference"]["stages_s"]
     for s in ("forward", "keypoints", "matching", "blackbox", "backward"):
