@@ -81,15 +81,14 @@ def learner_rows(device: torch.device, sizes, repeats: int, num_keypoints: int):
 def training(args, device: str, size: str, num_keypoints: int) -> dict:
     """``rfp train`` for ``args.steps`` steps; the step split from metrics.jsonl
     (the first step, which pays the one-off costs, left out of the medians)."""
+    from learner import train
     from learner.bench.parts import parse_size
-    from learner.cli import main as cli
 
     H, W = parse_size(size)
     workers = args.workers or max(1, len(os.sched_getaffinity(0)) - 1)
     with tempfile.TemporaryDirectory(prefix="rfp-gpu-check-") as tmp:
         run_dir = Path(tmp) / "train"
         flags = [
-            "train",
             "--workers",
             str(workers),
             "--iterations",
@@ -114,7 +113,10 @@ def training(args, device: str, size: str, num_keypoints: int) -> dict:
             f"sampling.num_keypoints={num_keypoints}",
         ]
         t0 = time.perf_counter()
-        cli(flags)
+        # rfp train's own flags and stage (the CLI module is the entry point's).
+        parser = argparse.ArgumentParser(prog="rfp train")
+        train.add_arguments(parser)
+        train.run(parser.parse_args(flags))
         wall = time.perf_counter() - t0
         lines = (run_dir / "metrics.jsonl").read_text().splitlines()
         rows = [json.loads(line) for line in lines if line.strip()]
