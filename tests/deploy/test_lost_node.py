@@ -95,7 +95,17 @@ class Cluster:
     def _start(self, args: list[str], join: bool = False) -> subprocess.Popen:
         ray = [sys.executable, "-c", JOIN] if join else [RAY]
         return subprocess.Popen(
-            [*ray, "start", "--block", "--disable-usage-stats", *args],
+            [
+                *ray,
+                "start",
+                "--block",
+                "--disable-usage-stats",
+                # Each node's agent on a free port: another Ray instance on the
+                # machine may hold the default 52365.
+                "--dashboard-agent-listen-port",
+                str(_free_port()),
+                *args,
+            ],
             env=self.env(),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
