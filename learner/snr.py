@@ -1,0 +1,168 @@
+"""The gradient's signal-to-noise ratio per parameter group (issue 15, item 2).
+
+A REINFORCE step's gradient ``g`` is an estimate of the true gradient ``mu`` with
+noise of covariance ``Sigma``. Per group of parameters (a top-level module of the
+network: XFeat's ``block1`` ... ``block5``, ``block_fusion`` (descriptors),
+``keypoint_head``, ``heatmap_head`` (reliability)) the ratio reported is the power
+ratio of one step's estimate,
+
+    snr = ||mu||^2 / tr(Sigma),
+
+so ``1 / snr`` steps (or pairs, when the noise is independent between pairs) are
+needed before the gradient's mean stands out of its noise. Why it matters: Adam
+divides every coordinate by its own noise, so where ``snr << 1`` each step moves
+each coordinate by about ``lr`` in a random direction, a random walk of
+``sqrt(steps) * lr`` whatever the reward says.
+
+Two estimators, one formula for the bias of ``||mean||^2``:
+
+- :class:`RunningSNR`, during training (``learner/snr/<group>`` on the dashboard):
+  a bias-corrected exponential average of the steps' gradients and of their
+  squares (the noise then includes the changes between pairs and steps);
+- :func:`snr_from_samples`, for the measurement of ``rfp diagnose`` on fixed pairs:
+  ``K`` independent estimates on each of ``P`` pairs, split into the noise of the
+  sampling within a pair and the spread between pairs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import numpy as np
+import torch
+
+
+def group_name(param_name: str, wrappers: tuple[str, ...] = ("net",)) -> str:
+    """The group of a parameter: the first component of its name that is not a
+    wrapper module (XFeat keeps its layers in ``net``): ``net.block1.0.layer.0
+    .weight`` -> ``block1``."""
+    parts = param_name.split(".")
+    while len(parts) > 1 and parts[0] in wrappers:
+        parts = parts[1:]
+    return parts[0]
+
+
+def parameter_groups(
+    model: torch.nn.Module, trainable_only: bool = True
+) -> dict[str, list[tuple[str, torch.nn.Parameter]]]:
+    """Named parameters by group, in the model's order."""
+    out: dict[str, list[tuple[str, torch.nn.Parameter]]] = {}
+    for name, p in model.named_parameters():
+        if trainable_only and not p.requires_grad:
+            continue
+        out.setdefault(group_name(name), []).append((name, p))
+    return out
+
+
+def flat_group_grads(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """Each group's gradient as one flat float64 CPU vector (groups without any
+    gradient left out; a parameter without a gradient counts as zeros)."""
+    out = {}
+    for group, params in parameter_groups(model).items():
+        if all(p.grad is None for _, p in params):
+            continue
+        parts = [
+            (p.grad if p.grad is not None else torch.zeros_like(p)).detach().flatten()
+            for _, p in params
+        ]
+        out[group] = torch.cat(parts).double().cpu()
+    return out
+
+
+class RunningSNR:
+    """Exponentially weighted mean ``m`` and mean square ``v`` of each step's
+    gradient, per coordinate, bias-corrected for the number of steps seen.
+
+    With normalised weights ``w_k`` (``sum w = 1``, ``s2 = sum w^2``):
+    ``E ||m||^2 = ||mu||^2 + s2 tr(Sigma)`` and ``E sum(v - m^2) = (1 - s2)
+    tr(Sigma)``, so both are solved for exactly (for gradients independent between
+    steps around a fixed mean). ``beta = 0.99``: about 200 steps in the average.
+    """
+
+    def __init__(self, beta: float = 0.99) -> None:
+        if not 0.0 < beta < 1.0:
+            raise ValueError(f"beta must be in (0, 1), got {beta}")
+        self.beta = beta
+        self.steps = 0
+        self.mean: dict[str, torch.Tensor] = {}
+        self.square: dict[str, torch.Tensor] = {}
+
+    def update(self, grads: dict[str, torch.Tensor]) -> None:
+        """Add one step's flat gradients (:func:`flat_group_grads`)."""
+        b = self.beta
+        for group, g in grads.items():
+            if group not in self.mean:
+                self.mean[group] = torch.zeros_like(g)
+                self.square[group] = torch.zeros_like(g)
+            self.mean[group].mul_(b).add_(g, alpha=1 - b)
+            self.square[group].mul_(b).addcmul_(g, g, value=1 - b)
+        self.steps += 1
+
+    def _weights(self) -> tuple[float, float]:
+        """``(1 - beta^t, s2)``: the bias correction and the sum of squared
+        normalised weights after ``t`` steps."""
+        b, t = self.beta, self.steps
+        corr = 1.0 - b**t
+        s2 = (1 - b) ** 2 * (1 - b ** (2 * t)) / ((1 - b * b) * corr * corr)
+        return corr, s2
+
+    def ratios(self) -> dict[str, float]:
+        """``||mu||^2 / tr(Sigma)`` per group (none before two steps; not part of
+        the checkpoint: a resumed run starts its average afresh)."""
+        if self.steps < 2:
+            return {}
+        corr, s2 = self._weights()
+        out = {}
+        for group, m in self.mean.items():
+            m = m / corr
+            v = self.square[group] / corr
+            noise = float((v - m * m).sum()) / (1.0 - s2)
+            signal = float((m * m).sum()) - s2 * noise
+            out[group] = signal / noise if noise > 0 else math.nan
+        return out
+
+    def metrics(self, prefix: str = "learner/snr/") -> dict[str, float]:
+        return {f"{prefix}{g}": v for g, v in self.ratios().items()}
+
+
+def snr_from_samples(samples: Iterable[Iterable[np.ndarray]]) -> dict[str, float]:
+    """The ratio of one pair's one-step estimate from ``K >= 2`` independent
+    estimates on each of ``P >= 2`` pairs (``samples[p][k]``: flat vectors of one
+    group).
+
+    Returns ``signal`` (unbiased ``||mu||^2``, ``mu`` the mean over the pairs),
+    ``within`` (mean over pairs of ``tr Sigma_p``, the sampling noise),
+    ``between`` (``tr`` of the covariance of the pairs' true gradients), ``snr``
+    ``= signal / (within + between)`` and ``snr_within = signal / within`` (the
+    ratio if every step saw the same pair), and ``z3``: the share of coordinates
+    whose mean is more than 3 standard errors from 0 (0.0027 by chance).
+    """
+    per_pair = [np.stack([np.asarray(g, np.float64) for g in s]) for s in samples]
+    P = len(per_pair)
+    Ks = {len(s) for s in per_pair}
+    if P < 2 or min(Ks) < 2 or len(Ks) != 1:
+        raise ValueError("need K >= 2 estimates on each of P >= 2 pairs, K the same")
+    K = Ks.pop()
+    means = np.stack([s.mean(axis=0) for s in per_pair])  # (P, D)
+    within = float(np.mean([s.var(axis=0, ddof=1).sum() for s in per_pair]))
+    mu = means.mean(axis=0)  # (D,)
+    spread = float(means.var(axis=0, ddof=1).sum())  # tr Var(pair means)
+    signal = float(mu @ mu) - spread / P
+    between = spread - within / K
+    all_g = np.concatenate(per_pair)  # (P K, D)
+    se = all_g.std(axis=0, ddof=1) / math.sqrt(P * K)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.abs(all_g.mean(axis=0)) / se
+    z3 = float(np.mean(np.nan_to_num(z, nan=0.0) > 3.0))
+    total = within + max(between, 0.0)
+    return {
+        "signal": signal,
+        "within": within,
+        "between": between,
+        "snr": signal / total if total > 0 else math.nan,
+        "snr_within": signal / within if within > 0 else math.nan,
+        "z3": z3,
+        "pairs": P,
+        "estimates_per_pair": K,
+    }
