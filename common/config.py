@@ -25,9 +25,12 @@ class ConfigError(ValueError):
 class DataConfig:
     source: str = "synthetic"
     """Training data: ``synthetic`` (generated scenes), ``yi``, ``pairs``,
-    ``colmap`` (a COLMAP model) or ``nerf`` (a transforms.json scene)."""
+    ``colmap`` (a COLMAP model), ``nerf`` (a transforms.json scene) or ``multi``
+    (several folders, listed in ``path``)."""
     path: str | None = None
-    """Folder of the Yi, pairs-with-gt, COLMAP or nerf data (not for synthetic)."""
+    """Folder of the Yi, pairs-with-gt, COLMAP or nerf data (not for synthetic);
+    for ``multi`` a comma-separated list of ``[FORMAT:]PATH`` (FORMAT yi, pairs,
+    colmap or nerf; detected when omitted)."""
     vis_threshold: float = 0.05
     """Yi layout: keep pairs whose covisibility value exceeds this."""
     min_overlap: float | None = None
@@ -50,7 +53,11 @@ class DataConfig:
     image_width: int = 320
     """Synthetic image width in pixels."""
     val_path: str | None = None
-    """Optional validation folder (Yi or pairs layout); synthetic when None."""
+    """Optional validation folder (any layout, detected), or a comma-separated list
+    of ``[FORMAT:]PATH`` as for ``multi``; synthetic when None."""
+    val_max_pairs: int | None = None
+    """Validate on at most this many pairs of the validation data, evenly spread
+    over it (a cheaper curve during training); None: all."""
     seed: int = 0
     """Seed of the synthetic scene generator (scenes are deterministic by seed)."""
 
@@ -109,6 +116,19 @@ class TrainConfig:
     """Update the feature network."""
     train_ngransac: bool = True
     """Update the NG-RANSAC network (only with estimator ngransac)."""
+    optimizer: str = "adam"
+    """Optimiser of both networks: ``adam`` (the paper's) or ``sgd``. With a gradient
+    dominated by noise Adam moves every coordinate by about lr a step in a random
+    direction; SGD moves each in proportion to its gradient."""
+    momentum: float = 0.0
+    """SGD momentum (``optimizer=sgd`` only)."""
+    train_groups: tuple[str, ...] = ()
+    """Groups of the feature network that train (top-level modules, the names of
+    ``learner/snr/<group>``: XFeat's block1..block5, block_fusion, keypoint_head,
+    heatmap_head); empty: all of them."""
+    snr_beta: float = 0.99
+    """Horizon of the running gradient signal-to-noise ratio per group logged as
+    ``learner/snr/<group>`` (exponential average, 0.99: about 200 steps); 0: off."""
     checkpoint_every: int = 15
     """Write a checkpoint every this many steps (and at the end)."""
     val_every: int = 15

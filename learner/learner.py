@@ -21,7 +21,9 @@ from common.detection import image_to_tensor
 from common.geometry import normalize_points
 from common.models.base import FeatureNet
 from common.types import Pair, RolloutResult, RolloutTask
+from learner.optim import make_optimizer, trainable_parameters
 from learner.reinforce import reinforce_surrogate
+from learner.snr import RunningSNR, flat_group_grads
 
 
 @dataclass
@@ -77,19 +79,26 @@ class Learner:
         self.model = model.to(self.device)
         self.ngransac = ngransac.to(self.device) if ngransac is not None else None
         tc = config.train
+        for p in self.model.parameters():
+            p.requires_grad_(tc.train_features)
         self.opt_features = (
-            torch.optim.Adam(self.model.parameters(), lr=tc.lr_features)
+            make_optimizer(
+                trainable_parameters(self.model, tc.train_groups), tc, tc.lr_features
+            )
             if tc.train_features
             else None
         )
         use_ng = self.ngransac is not None and tc.train_ngransac
         self.opt_ngransac = (
-            torch.optim.Adam(self.ngransac.parameters(), lr=tc.lr_ngransac)
+            make_optimizer(self.ngransac.parameters(), tc, tc.lr_ngransac)
             if use_ng
             else None
         )
-        for p in self.model.parameters():
-            p.requires_grad_(tc.train_features)
+        self.snr = (
+            RunningSNR(tc.snr_beta)
+            if tc.snr_beta > 0 and self.opt_features is not None
+            else None
+        )
         if self.ngransac is not None:
             for p in self.ngransac.parameters():
                 p.requires_grad_(use_ng)
@@ -345,6 +354,9 @@ class Learner:
     def optimizer_step(self) -> dict[str, float]:
         """Apply the accumulated gradient; the policy version moves on by one."""
         metrics = {"learner/grad_norm_features": _grad_norm(self.model)}
+        if self.snr is not None:
+            self.snr.update(flat_group_grads(self.model))
+            metrics.update(self.snr.metrics())
         if self.ngransac is not None:
             metrics["learner/grad_norm_ngransac"] = _grad_norm(self.ngransac)
         for opt in (self.opt_features, self.opt_ngransac):

@@ -1,0 +1,50 @@
+"""The optimisers and the trainable part of the feature network (``train.optimizer``,
+``train.momentum``, ``train.train_groups``)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import torch
+
+from common.config import TrainConfig
+from learner.snr import group_name
+
+OPTIMIZERS = ("adam", "sgd")
+
+
+def make_optimizer(
+    params: Iterable[torch.nn.Parameter], tc: TrainConfig, lr: float
+) -> torch.optim.Optimizer:
+    """Adam (the paper's) or SGD with ``tc.momentum``; unknown names fail."""
+    params = list(params)
+    if tc.optimizer == "adam":
+        return torch.optim.Adam(params, lr=lr)
+    if tc.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=lr, momentum=tc.momentum)
+    raise ValueError(
+        f"train.optimizer: unknown optimizer {tc.optimizer!r}; "
+        f"choices: {', '.join(OPTIMIZERS)}"
+    )
+
+
+def trainable_parameters(
+    model: torch.nn.Module, groups: tuple[str, ...]
+) -> list[torch.nn.Parameter]:
+    """The parameters of ``groups`` (all for an empty tuple); the others get
+    ``requires_grad = False``. A group the model does not have is an error that
+    lists those it has."""
+    names = {group_name(n) for n, _ in model.named_parameters()}
+    unknown = sorted(set(groups) - names)
+    if unknown:
+        raise ValueError(
+            f"train.train_groups: the model has no group {unknown[0]!r}; "
+            f"groups: {', '.join(sorted(names))}"
+        )
+    out = []
+    for name, p in model.named_parameters():
+        train = not groups or group_name(name) in groups
+        p.requires_grad_(train)
+        if train:
+            out.append(p)
+    return out
