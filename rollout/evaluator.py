@@ -17,6 +17,7 @@ import torch
 from common.config import Config
 from common.data import build_dataset
 from common.data.errors import BadInputError
+from common.data.multi import spread_indices
 from common.evaluation import (
     NetworkMethod,
     eval_estimator_config,
@@ -69,7 +70,7 @@ class ValidationWorker:
             self.ngransac = NGRansacNet().eval()
         dataset = build_dataset(config.data, "val")
         self.pairs, self.skipped = [], 0
-        for i in range(len(dataset)):
+        for i in spread_indices(len(dataset), config.data.val_max_pairs):
             try:
                 self.pairs.append(dataset[i])
             except BadInputError:

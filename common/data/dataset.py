@@ -15,12 +15,13 @@ from common.config import ConfigError, DataConfig
 from common.data import colmap, nerf
 from common.data.colmap_model import find_model
 from common.data.errors import BadInputError
+from common.data.multi import open_many
 from common.data.pairs import PAIRS_FILE, PairsDataset
 from common.data.synthetic import SyntheticDataset
 from common.data.yi import YiDataset
 from common.types import Pair
 
-SOURCES = ("synthetic", "yi", "pairs", "colmap", "nerf")
+SOURCES = ("synthetic", "yi", "pairs", "colmap", "nerf", "multi")
 LAYOUTS = ("yi", "pairs", "colmap", "nerf")
 SPLITS = ("train", "val")
 # Seeds of split s of config seed c: c * 2 * STRIDE + s * STRIDE + index, so the
@@ -110,30 +111,25 @@ def build_dataset(cfg: DataConfig, split: str) -> PairDataset:
         raise ConfigError(
             f"data.source: unknown source {cfg.source!r}; choices: {', '.join(SOURCES)}"
         )
-    if split == "val" and cfg.val_path is not None:
-        found = detect_layout(cfg.val_path)
+
+    def open_one(path: str, layout: str | None, expect: str | None = None):
+        found = layout or detect_layout(path)
+        if expect is not None and found != expect:
+            raise ConfigError(
+                f"data.source is {expect} but {path} holds the {found} layout"
+            )
         return open_folder(
-            cfg.val_path,
-            found,
-            cfg.vis_threshold,
-            cfg.max_image_dim,
-            pair_bounds(found, cfg),
+            path, found, cfg.vis_threshold, cfg.max_image_dim, pair_bounds(found, cfg)
         )
+
+    if split == "val" and cfg.val_path is not None:
+        return open_many(cfg.val_path, open_one)
     if split == "train" and cfg.source != "synthetic":
         if cfg.path is None:
             raise ConfigError(f"data.path: required for data.source={cfg.source}")
-        found = detect_layout(cfg.path)
-        if found != cfg.source:
-            raise ConfigError(
-                f"data.source is {cfg.source} but {cfg.path} holds the {found} layout"
-            )
-        return open_folder(
-            cfg.path,
-            found,
-            cfg.vis_threshold,
-            cfg.max_image_dim,
-            pair_bounds(found, cfg),
-        )
+        if cfg.source == "multi":
+            return open_many(cfg.path, open_one)
+        return open_one(cfg.path, None, cfg.source)
     count = cfg.synthetic_pairs if split == "train" else cfg.synthetic_val_pairs
     if not 0 <= count < SEED_STRIDE:
         raise ConfigError(
