@@ -1,0 +1,80 @@
+"""Paired bootstrap intervals over pairs: is method B better than method A on the
+same pairs?
+
+Resampling the pairs (with replacement) keeps each pair's two errors together, so
+the difference's interval reflects what the pairs share (a hard pair is hard for
+both methods). Percentile intervals; the resampled indices come from one seeded
+generator, so an interval is reproducible.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from common.metrics import AUC_THRESHOLDS, auc_exact, auc_yi, clean_errors
+
+
+def bootstrap_distribution(
+    a: Sequence[float],
+    b: Sequence[float],
+    statistic: Callable[[np.ndarray], float],
+    resamples: int = 10_000,
+    seed: int = 0,
+) -> np.ndarray:
+    """``statistic(b[idx]) - statistic(a[idx])`` for ``resamples`` index vectors
+    ``idx`` drawn with replacement from the ``n`` pairs, ``(resamples,)``."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape or a.ndim != 1 or len(a) == 0:
+        raise ValueError(
+            f"paired samples of one length needed, got {a.shape} and {b.shape}"
+        )
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(a), size=(resamples, len(a)))  # (R, n)
+    return np.array([statistic(b[i]) - statistic(a[i]) for i in idx])
+
+
+def paired_bootstrap(
+    a: Sequence[float],
+    b: Sequence[float],
+    statistic: Callable[[np.ndarray], float],
+    resamples: int = 10_000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict[str, float]:
+    """``{"a", "b", "diff", "lo", "hi"}``: the statistic of each, their difference
+    ``b - a`` and its percentile interval at ``level``."""
+    dist = bootstrap_distribution(a, b, statistic, resamples, seed)
+    alpha = (1.0 - level) / 2.0
+    sa, sb = statistic(np.asarray(a, np.float64)), statistic(np.asarray(b, np.float64))
+    return {
+        "a": float(sa),
+        "b": float(sb),
+        "diff": float(sb - sa),
+        "lo": float(np.quantile(dist, alpha)),
+        "hi": float(np.quantile(dist, 1.0 - alpha)),
+    }
+
+
+def auc_differences(
+    errors_a: Sequence[float],
+    errors_b: Sequence[float],
+    thresholds: Sequence[float] = AUC_THRESHOLDS,
+    resamples: int = 10_000,
+    seed: int = 0,
+) -> dict[str, dict[str, float]]:
+    """Paired bootstrap of the AUC difference ``b - a`` per form and threshold:
+    keys ``auc@10`` (exact) and ``auc_yi@10`` (the paper's binned form), ...
+    Failures are 180 degrees (:func:`common.metrics.clean_errors`)."""
+    a, b = clean_errors(errors_a), clean_errors(errors_b)
+    out = {}
+    for T in thresholds:
+        for name, fn in (("auc", auc_exact), ("auc_yi", auc_yi)):
+            key = str(int(T)) if float(T).is_integer() else str(T)
+
+            def stat(e, fn=fn, T=T, key=key):
+                return fn(e, (T,))[key]
+
+            out[f"{name}@{key}"] = paired_bootstrap(a, b, stat, resamples, seed=seed)
+    return out

@@ -1,0 +1,127 @@
+"""``rfp compare``: the AUC difference between two methods of ``rfp eval`` results
+on the same pairs, with a paired bootstrap interval over pairs.
+
+``--a LABEL`` and ``--b LABEL`` name methods of one ``results.json`` (evaluated
+side by side, so each pair had the same estimator seed for both), or
+``--a FILE:LABEL`` / ``--b FILE:LABEL`` of two files (then the seeds may differ:
+that is how RANSAC's own noise is measured, one network under two seeds). Per
+scene, and pooled over every pair (``all``), for the exact and the binned (Yi)
+AUC at 5/10/20 degrees: ``b - a`` and its 95 % percentile interval. Also the
+behaviour statistics of both (key points per image, matches, inlier ratios).
+Writes ``--output`` (JSON) and the markdown table beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from common.bootstrap import auc_differences
+from common.metrics import scene_summary
+
+COMMAND = "compare"
+HELP = "paired bootstrap of the AUC difference of two evaluated methods"
+
+
+def load_method(spec: str, default_file: str | None) -> tuple[str, dict]:
+    """``[FILE:]LABEL`` to ``(label, {scene: [records]})``."""
+    path, sep, label = spec.rpartition(":")
+    if not sep or not path.endswith(".json"):
+        path, label = default_file, spec
+    if path is None:
+        raise ValueError(f"{spec}: give FILE:LABEL or --results FILE")
+    results = json.loads(Path(path).read_text())
+    methods = results["methods"]
+    if label not in methods:
+        raise ValueError(f"{path}: no method {label!r}; methods: {', '.join(methods)}")
+    return label, methods[label]["pairs"]
+
+
+def _errors(records: list[dict]) -> list[float]:
+    return [r["error"] for r in records]
+
+
+def compare(
+    a: dict[str, list[dict]],
+    b: dict[str, list[dict]],
+    resamples: int = 10_000,
+    seed: int = 0,
+) -> dict:
+    """Per scene and ``all``: AUC differences ``b - a`` with intervals and both
+    methods' statistics. The pairs must be the same, in the same order."""
+    if list(a) != list(b):
+        raise ValueError(f"different scenes: {list(a)} and {list(b)}")
+    out = {}
+    groups = {s: (a[s], b[s]) for s in a}
+    groups["all"] = ([r for s in a for r in a[s]], [r for s in b for r in b[s]])
+    for name, (ra, rb) in groups.items():
+        if [r.get("name") for r in ra] != [r.get("name") for r in rb]:
+            raise ValueError(f"{name}: the two methods saw different pairs")
+        out[name] = {
+            "pairs": len(ra),
+            "auc": auc_differences(
+                _errors(ra), _errors(rb), resamples=resamples, seed=seed
+            ),
+            "stats_a": scene_summary(ra)["stats"],
+            "stats_b": scene_summary(rb)["stats"],
+        }
+    return out
+
+
+def markdown(result: dict, label_a: str, label_b: str) -> str:
+    lines = [
+        f"b = {label_b}, a = {label_a}; differences b - a with 95 % paired "
+        "bootstrap intervals over pairs",
+        "",
+        "| scene | pairs | metric | a | b | b - a | interval |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for scene, r in result.items():
+        for metric, d in r["auc"].items():
+            lines.append(
+                f"| {scene} | {r['pairs']} | {metric} | {d['a']:.3f} | {d['b']:.3f} "
+                f"| {d['diff']:+.3f} | [{d['lo']:+.3f}, {d['hi']:+.3f}] |"
+            )
+    lines += [
+        "",
+        "| scene | method | key points | matches | inlier ratio | GT inlier ratio |",
+        "|---|---|---|---|---|---|",
+    ]
+    for scene, r in result.items():
+        for tag, label in (("stats_a", label_a), ("stats_b", label_b)):
+            st = r[tag]
+            lines.append(
+                f"| {scene} | {label} | {st['keypoints']:.0f} | {st['matches']:.0f} "
+                f"| {st['inlier_ratio']:.3f} | {st['gt_inlier_ratio']:.3f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def run(args: argparse.Namespace) -> Path:
+    label_a, a = load_method(args.a, args.results)
+    label_b, b = load_method(args.b, args.results)
+    result = compare(a, b, args.resamples, args.seed)
+    out = Path(args.output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"a": args.a, "b": args.b, "scenes": result}, indent=1))
+    table = markdown(result, args.a, args.b)
+    out.with_suffix(".md").write_text(table)
+    print(table)
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    a = parser.add_argument
+    a("--results", help="results.json holding both methods (or use FILE:LABEL)")
+    a("--a", required=True, help="reference method: LABEL or FILE:LABEL")
+    a("--b", required=True, help="compared method: LABEL or FILE:LABEL")
+    a("--resamples", type=int, default=10_000, help="bootstrap resamples")
+    a("--seed", type=int, default=0, help="seed of the resampling")
+    a("--output", default="compare.json", help="output JSON (table beside it)")
+
+
+if __name__ == "__main__":
+    from learner.cli import stage_main
+
+    stage_main(COMMAND)

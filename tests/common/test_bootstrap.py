@@ -1,0 +1,57 @@
+"""Paired bootstrap against a case small enough to enumerate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.bootstrap import auc_differences, bootstrap_distribution, paired_bootstrap
+from common.metrics import auc_exact
+
+
+def test_two_pairs_enumerated():
+    """Differences 0 and 1 under the mean: a resample of the two pairs has mean
+    difference 0, 0.5 or 1 with probabilities 1/4, 1/2, 1/4."""
+    a, b = [0.0, 0.0], [0.0, 1.0]
+    dist = bootstrap_distribution(a, b, np.mean, resamples=40_000, seed=1)
+    for value, p in ((0.0, 0.25), (0.5, 0.5), (1.0, 0.25)):
+        freq = np.mean(np.isclose(dist, value))
+        assert abs(freq - p) < 4 * np.sqrt(p * (1 - p) / len(dist))
+    r = paired_bootstrap(a, b, np.mean, resamples=40_000, seed=1)
+    assert r["diff"] == 0.5
+    assert (r["lo"], r["hi"]) == (0.0, 1.0)
+
+
+def test_a_constant_shift_has_a_point_interval():
+    a = np.array([1.0, 4.0, 2.5, 9.0])
+    r = paired_bootstrap(a, a + 3.0, np.mean, resamples=500)
+    assert r["diff"] == pytest.approx(3.0)
+    assert r["lo"] == pytest.approx(3.0) and r["hi"] == pytest.approx(3.0)
+
+
+def test_pairing_matters():
+    """The same two samples, paired or not: pairing removes the pairs' shared
+    spread, so the paired interval is narrower than a shuffled pairing's."""
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 30, 200)
+    b = a * 0.9
+    paired = paired_bootstrap(a, b, np.mean, resamples=2000)
+    unpaired = paired_bootstrap(a, rng.permutation(b), np.mean, resamples=2000)
+    assert paired["hi"] - paired["lo"] < 0.2 * (unpaired["hi"] - unpaired["lo"])
+    assert paired["hi"] < 0
+
+
+def test_auc_differences_keys_and_values():
+    a = [1.0, 12.0, 3.0, 180.0, 7.0]
+    b = [0.5, 6.0, 3.0, 15.0, 7.0]
+    out = auc_differences(a, b, resamples=200)
+    assert set(out) == {f"{f}@{t}" for f in ("auc", "auc_yi") for t in (5, 10, 20)}
+    assert out["auc@10"]["diff"] == pytest.approx(
+        auc_exact(b, (10,))["10"] - auc_exact(a, (10,))["10"]
+    )
+    assert out["auc@20"]["lo"] <= out["auc@20"]["diff"] <= out["auc@20"]["hi"]
+
+
+def test_unpaired_lengths_fail():
+    with pytest.raises(ValueError, match="paired"):
+        bootstrap_distribution([1.0], [1.0, 2.0], np.mean)
