@@ -26,6 +26,8 @@ STAGES: list[str] = [
     "learner.eval_homography",
     "learner.eval_sfm",
     "learner.reconstruct",
+    "learner.diagnose",
+    "learner.compare",
 ]
 
 

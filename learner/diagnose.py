@@ -1,0 +1,214 @@
+"""``rfp diagnose``: measurements that say why training does or does not learn
+(issue 15): the gradient's signal-to-noise ratio per parameter group on real pairs
+(``--what snr``) and the match between training's key-point distribution and the
+test procedure's selection (``--what keypoints``).
+
+Both read the training configuration (``--config``, ``--set``), so they measure
+the run that configuration trains: its data (``--split train`` or ``val``), image
+size, backbone and weights, sampling and black box.
+
+``snr``: ``--estimates K`` independent REINFORCE estimates (one step of one pair
+each, new key-point and match draws and RANSAC seeds) on each of ``--pairs P``
+pairs spread over the split; per group :func:`learner.snr.snr_from_samples`.
+Writes ``snr.json``, ``snr.md`` and ``snr.png`` into ``--output``.
+
+``keypoints``: :func:`learner.keypoint_match.keypoint_match` on both images of
+``--pairs`` pairs, for the configured distribution and for the cell softmax
+alone (XFeat with ``reliability=False``, the distribution an adapter without the
+reliability trained on). Writes ``keypoints.json`` and ``keypoints.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common.config import Config, load_config, preset_path
+from common.data import build_dataset
+from common.data.errors import BadInputError
+from common.data.multi import spread_indices
+from common.models.registry import build_backbone
+from learner.blackbox import make_blackbox
+from learner.keypoint_match import keypoint_match
+from learner.learner import Learner
+from learner.snr import flat_group_grads, snr_from_samples
+
+COMMAND = "diagnose"
+HELP = "gradient SNR per parameter group; training vs test key-point distribution"
+WHATS = ("snr", "keypoints")
+
+
+def spread_pairs(dataset, count: int) -> list:
+    """``count`` readable pairs at evenly spaced indices (bad ones skipped)."""
+    out = []
+    for i in spread_indices(len(dataset), count):
+        try:
+            out.append(dataset[i])
+        except BadInputError as e:
+            print(f"skipped pair {i}: {e}", file=sys.stderr)
+    return out
+
+
+def measure_snr(config: Config, pairs: list, estimates: int) -> dict:
+    """Per group (and ``all``): :func:`snr_from_samples` of ``estimates`` one-pair
+    REINFORCE estimates on each pair, plus the seconds per estimate."""
+    model, _ = build_backbone(config.model)
+    learner = Learner(config, model, "cpu")
+    blackbox = make_blackbox(config)
+    grads: dict[str, list[list[np.ndarray]]] = {}
+    t0 = time.perf_counter()
+    try:
+        for p, pair in enumerate(pairs):
+            for g in grads.values():
+                g.append([])
+            for k in range(estimates):
+                samples, tasks = learner.sample([pair], [0], step=p * estimates + k)
+                results = blackbox.run(tasks)
+                learner.zero_grad()
+                learner.backward(samples, results)
+                flat = flat_group_grads(learner.model)
+                flat["all"] = torch.cat(list(flat.values()))
+                for name, vec in flat.items():
+                    grads.setdefault(name, [[] for _ in range(p + 1)])
+                    grads[name][p].append(vec.float().numpy())
+            print(f"snr: pair {p + 1}/{len(pairs)}", file=sys.stderr)
+    finally:
+        blackbox.close()
+    seconds = (time.perf_counter() - t0) / max(1, len(pairs) * estimates)
+    out = {name: snr_from_samples(s) for name, s in grads.items()}
+    sizes = {n: int(p.numel()) for n, p in _group_sizes(learner.model).items()}
+    for name in out:
+        out[name]["parameters"] = sizes.get(name, sum(sizes.values()))
+    return {"groups": out, "seconds_per_estimate": seconds}
+
+
+def _group_sizes(model) -> dict[str, torch.Tensor]:
+    from learner.snr import parameter_groups
+
+    return {
+        g: torch.zeros(sum(p.numel() for _, p in ps))
+        for g, ps in parameter_groups(model).items()
+    }
+
+
+def snr_table(result: dict) -> str:
+    lines = [
+        "| group | parameters | snr (one pair, one step) | snr within a pair | "
+        "pairs for snr 1 | coords with z>3 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, r in result["groups"].items():
+        need = 1.0 / r["snr"] if r["snr"] > 0 else float("inf")
+        lines.append(
+            f"| {name} | {r['parameters']} | {r['snr']:.4f} | {r['snr_within']:.4f} "
+            f"| {need:.0f} | {r['z3']:.4f} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_snr(result: dict, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(result["groups"])
+    snr = [max(result["groups"][n]["snr"], 1e-5) for n in names]
+    within = [max(result["groups"][n]["snr_within"], 1e-5) for n in names]
+    x = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.bar(x - 0.2, snr, 0.4, label="one pair, one step (all noise)")
+    ax.bar(x + 0.2, within, 0.4, label="same pair (sampling noise only)")
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_xticks(x, names, rotation=30, ha="right")
+    ax.set_ylabel("||E g||^2 / tr Cov g")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def measure_keypoints(config: Config, pairs: list) -> dict:
+    """Means over images of :func:`keypoint_match` for the configured model and,
+    for XFeat, the cell softmax alone."""
+    model, _ = build_backbone(config.model)
+    variants = {"configured": model}
+    if hasattr(model, "reliability"):
+        import copy
+
+        alone = copy.deepcopy(model)
+        alone.reliability = False
+        variants["cell softmax alone"] = alone
+    out = {}
+    for name, m in variants.items():
+        rows = [keypoint_match(m, im) for pr in pairs for im in (pr.image0, pr.image1)]
+        out[name] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+        out[name]["images"] = len(rows)
+    return out
+
+
+def keypoints_table(result: dict) -> str:
+    keys = [k for k in next(iter(result.values())) if k != "images"]
+    lines = ["| distribution | " + " | ".join(keys) + " |"]
+    lines.append("|---" * (len(keys) + 1) + "|")
+    for name, r in result.items():
+        lines.append(f"| {name} | " + " | ".join(f"{r[k]:.4g}" for k in keys) + " |")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> Path:
+    path = preset_path(args.config) if args.config else None
+    config = load_config(path, args.overrides)
+    config = _in_process(config)
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.train.seed)
+    pairs = spread_pairs(build_dataset(config.data, args.split), args.pairs)
+    if args.what == "snr":
+        result = measure_snr(config, pairs, args.estimates)
+        result["config"] = {"preset": args.config, "overrides": args.overrides}
+        result["pairs"] = [f"{p.scene}/{p.name}" for p in pairs]
+        (out / "snr.json").write_text(json.dumps(result, indent=1))
+        table = snr_table(result)
+        (out / "snr.md").write_text(table + "\n")
+        plot_snr(result, out / "snr.png", " ".join(args.overrides)[:150])
+        print(table)
+        return out / "snr.json"
+    result = measure_keypoints(config, pairs)
+    (out / "keypoints.json").write_text(json.dumps(result, indent=1))
+    table = keypoints_table(result)
+    (out / "keypoints.md").write_text(table + "\n")
+    print(table)
+    return out / "keypoints.json"
+
+
+def _in_process(config: Config) -> Config:
+    from common.config import with_overrides
+
+    # A measurement, not a run: the black box in this process, on the CPU.
+    return with_overrides(config, train=dict(workers=0, device="cpu"))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    a = parser.add_argument
+    a("--what", choices=WHATS, required=True, help="which measurement")
+    a("--config", help="training YAML or preset whose run is measured")
+    a("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    a("--split", choices=("train", "val"), default="train", help="pairs from")
+    a("--pairs", type=int, default=8, help="pairs, spread over the split")
+    a("--estimates", type=int, default=8, help="snr: estimates per pair")
+    a("--output", default="diagnose", help="output folder")
+
+
+if __name__ == "__main__":
+    from learner.cli import stage_main
+
+    stage_main(COMMAND)
