@@ -126,6 +126,10 @@ class TrainConfig:
     """Groups of the feature network that train (top-level modules, the names of
     ``learner/snr/<group>``: XFeat's block1..block5, block_fusion, keypoint_head,
     heatmap_head); empty: all of them."""
+    shuffle_losses: bool = False
+    """The control run: each micro-batch's losses are permuted among its runs
+    before the update (same draws, optimiser and loss values, no information on
+    which sample earned which)."""
     snr_beta: float = 0.99
     """Horizon of the running gradient signal-to-noise ratio per group logged as
     ``learner/snr/<group>`` (exponential average, 0.99: about 200 steps); 0: off."""

@@ -13,6 +13,7 @@ from common.config import Config
 from common.data.errors import BadInputError
 from common.types import Pair, RolloutResult
 from learner.blackbox import peak_rss_mb
+from learner.control import shuffle_losses
 from learner.learner import Learner, PairSample
 from rollout.worker import summarize
 
@@ -167,11 +168,15 @@ def train_step(
         pipeline.pending = Prefetch(next_pairs, next_inflight)
     t2 = time.perf_counter()
     results_all, wait, backward, parts = [], 0.0, 0.0, []
-    for samples, handle in inflight:
+    for chunk, (samples, handle) in enumerate(inflight):
         tw = time.perf_counter()
         results = blackbox.gather(handle)
         tb = time.perf_counter()
-        parts.append(learner.backward(samples, results))
+        if tc.shuffle_losses:
+            shuffled = shuffle_losses(results, tc.seed, learner.step, chunk)
+            parts.append(learner.backward(samples, shuffled))
+        else:
+            parts.append(learner.backward(samples, results))
         backward += time.perf_counter() - tb
         wait += tb - tw
         results_all.extend(results)
