@@ -138,7 +138,8 @@ def plot_snr(result: dict, path: Path, title: str) -> None:
 
 def measure_keypoints(config: Config, pairs: list) -> dict:
     """Means over images of :func:`keypoint_match` for the configured model and,
-    for XFeat, the cell softmax alone."""
+    for XFeat, the cell softmax alone (both against the configured model's test
+    selection)."""
     model, _ = build_backbone(config.model)
     variants = {"configured": model}
     if hasattr(model, "reliability"):
@@ -149,7 +150,11 @@ def measure_keypoints(config: Config, pairs: list) -> dict:
         variants["cell softmax alone"] = alone
     out = {}
     for name, m in variants.items():
-        rows = [keypoint_match(m, im) for pr in pairs for im in (pr.image0, pr.image1)]
+        rows = [
+            keypoint_match(m, im, test_model=model)
+            for pr in pairs
+            for im in (pr.image0, pr.image1)
+        ]
         out[name] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
         out[name]["images"] = len(rows)
     return out

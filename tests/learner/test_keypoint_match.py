@@ -51,10 +51,12 @@ def test_hand_worked_map():
         max_keypoints=2,
         nms_radius=1,
         border=2,
+        radius=1,
     )
     Z = 398 + 10 + 2
     # Within the 3 x 3 windows of the two peaks: 8 + 10 and 8 + 2.
     assert r["mass_near_test"] == pytest.approx((18 + 10) / Z)
+    assert r["mass_on_test"] == pytest.approx(12 / Z)
     assert r["test_keypoints"] == 2
     assert r["mass_above_threshold"] == pytest.approx(1.0)
     # Border of 2: 400 - 16 * 16 = 144 plane pixels.
