@@ -52,3 +52,17 @@ def test_train_groups_freeze_the_rest():
 def test_unknown_group_lists_the_groups():
     with pytest.raises(ValueError, match="block_fusion"):
         trainable_parameters(XFeat(), ("head",))
+
+
+def test_snr_is_logged_per_trained_group():
+    config = load_config(None, ["train.train_groups=heatmap_head,keypoint_head"])
+    model = XFeat()
+    learner = Learner(config, model, "cpu")
+    metrics = {}
+    for _ in range(3):
+        for p in model.parameters():
+            if p.requires_grad:
+                p.grad = torch.randn_like(p)
+        metrics = learner.optimizer_step()
+    snr = {k for k in metrics if k.startswith("learner/snr/")}
+    assert snr == {"learner/snr/heatmap_head", "learner/snr/keypoint_head"}
