@@ -26,8 +26,11 @@ HELP = "paired bootstrap of the AUC difference of two evaluated methods"
 
 def load_method(spec: str, default_file: str | None) -> tuple[str, dict]:
     """``[FILE:]LABEL`` to ``(label, {scene: [records]})``."""
-    path, sep, label = spec.rpartition(":")
-    if not sep or not path.endswith(".json"):
+    # Labels may hold colons themselves (``xfeat:main``): the file ends at .json.
+    head, sep, tail = spec.partition(".json:")
+    if sep:
+        path, label = head + ".json", tail
+    else:
         path, label = default_file, spec
     if path is None:
         raise ValueError(f"{spec}: give FILE:LABEL or --results FILE")

@@ -49,5 +49,8 @@ def test_load_method_names_the_missing_label(tmp_path):
     path = tmp_path / "r.json"
     path.write_text(json.dumps({"methods": {"xfeat": {"pairs": {}}}}))
     assert load_method(f"{path}:xfeat", None) == ("xfeat", {})
-    with pytest.raises(ValueError, match="methods: xfeat"):
+    path.write_text(json.dumps({"methods": {"xfeat:main": {"pairs": {"s": []}}}}))
+    assert load_method(f"{path}:xfeat:main", None) == ("xfeat:main", {"s": []})
+    assert load_method("xfeat:main", str(path)) == ("xfeat:main", {"s": []})
+    with pytest.raises(ValueError, match="methods: xfeat:main"):
         load_method(f"{path}:disk", None)
