@@ -70,6 +70,16 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "colmap:DATA",
         "output",
     ),
+    "diagnose": (
+        "learner.diagnose",
+        "gradient SNR per parameter group; training vs test key-point distribution",
+        "output",
+    ),
+    "compare": (
+        "learner.eval.compare",
+        "paired bootstrap of the AUC difference of two evaluated methods",
+        "output",
+    ),
 }
 
 

@@ -21,6 +21,7 @@ import torch
 from common.config import Config, EstimatorConfig
 from common.data import build_dataset
 from common.data.errors import BadInputError
+from common.data.multi import spread_indices
 from common.eval_spec import EvalConfig, open_dataset, parse_data, parse_methods
 from common.evaluation import (
     FeatureMethod,
@@ -77,7 +78,7 @@ class ValidationWorker:
             self.ngransac = NGRansacNet().eval()
         dataset = build_dataset(config.data, "val")
         self.pairs, self.skipped = [], 0
-        for i in range(len(dataset)):
+        for i in spread_indices(len(dataset), config.data.val_max_pairs):
             try:
                 self.pairs.append(dataset[i])
             except BadInputError:
