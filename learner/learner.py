@@ -400,6 +400,7 @@ class Learner:
             "step": self.step,
             "policy_version": self.policy_version,
             "generator": self.generator.get_state(),
+            "snr": self.snr.state_dict() if self.snr else None,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -413,6 +414,8 @@ class Learner:
         self.step = int(state["step"])
         self.policy_version = int(state["policy_version"])
         self.generator.set_state(state["generator"].cpu())
+        if self.snr is not None and state.get("snr"):
+            self.snr.load_state_dict(state["snr"])
 
 
 def _grad_norm(module: torch.nn.Module) -> float:

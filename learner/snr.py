@@ -99,6 +99,16 @@ class RunningSNR:
             self.square[group].mul_(b).addcmul_(g, g, value=1 - b)
         self.steps += 1
 
+    def state_dict(self) -> dict:
+        # In the checkpoint, so that a resumed run logs the same numbers as an
+        # uninterrupted one (the fault tests compare every logged value).
+        return {"steps": self.steps, "mean": self.mean, "square": self.square}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.steps = int(state["steps"])
+        self.mean = {k: v.clone() for k, v in state["mean"].items()}
+        self.square = {k: v.clone() for k, v in state["square"].items()}
+
     def _weights(self) -> tuple[float, float]:
         """``(1 - beta^t, s2)``: the bias correction and the sum of squared
         normalised weights after ``t`` steps."""
@@ -108,8 +118,7 @@ class RunningSNR:
         return corr, s2
 
     def ratios(self) -> dict[str, float]:
-        """``||mu||^2 / tr(Sigma)`` per group (none before two steps; not part of
-        the checkpoint: a resumed run starts its average afresh)."""
+        """``||mu||^2 / tr(Sigma)`` per group (none before two steps)."""
         if self.steps < 2:
             return {}
         corr, s2 = self._weights()

@@ -80,3 +80,23 @@ def test_running_snr_is_silent_before_two_steps():
     assert run.metrics() == {}
     run.update({"g": torch.zeros(3, dtype=torch.float64)})
     assert set(run.metrics()) == {"learner/snr/g"}
+
+
+def test_running_snr_resumes_from_its_state():
+    """A resumed run logs what an uninterrupted one would: the state round-trips
+    through a checkpoint-style save and load."""
+    g = torch.Generator().manual_seed(0)
+    steps = [{"a": torch.randn(5, generator=g) + 1.0} for _ in range(6)]
+    straight = RunningSNR(0.9)
+    for s in steps:
+        straight.update(s)
+    first = RunningSNR(0.9)
+    for s in steps[:3]:
+        first.update(s)
+    resumed = RunningSNR(0.9)
+    resumed.load_state_dict({k: v for k, v in first.state_dict().items()})
+    for s in steps[3:]:
+        resumed.update(s)
+    assert resumed.steps == 6
+    assert resumed.ratios() == straight.ratios()
+    assert RunningSNR(0.9).ratios() == {}
