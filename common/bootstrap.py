@@ -16,6 +16,32 @@ import numpy as np
 from common.metrics import AUC_THRESHOLDS, auc_exact, auc_yi, clean_errors
 
 
+def bootstrap_statistic(
+    samples: Sequence[float] | np.ndarray,
+    statistic: Callable[[np.ndarray], float],
+    resamples: int = 10_000,
+    seed: int = 0,
+) -> np.ndarray:
+    """``statistic(samples[idx])`` for ``resamples`` index vectors ``idx`` drawn with
+    replacement from the ``n`` rows of ``samples`` ``(n, ...)``, ``(resamples,)``.
+
+    The one bootstrap of the project: a paired bootstrap resamples rows that hold
+    both methods' values (:func:`bootstrap_distribution`), the bench resamples its
+    repetitions' ratios (``learner.bench.paired``)."""
+    s = np.asarray(samples, np.float64)
+    if s.ndim == 0 or len(s) == 0:
+        raise ValueError(f"bootstrap: a non-empty sample needed, got {s.shape}")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(s), size=(resamples, len(s)))  # (R, n)
+    return np.array([statistic(s[i]) for i in idx])
+
+
+def percentile_interval(dist: np.ndarray, level: float = 0.95) -> tuple[float, float]:
+    """The central ``level`` interval of a bootstrap distribution."""
+    alpha = (1.0 - level) / 2.0
+    return float(np.quantile(dist, alpha)), float(np.quantile(dist, 1.0 - alpha))
+
+
 def bootstrap_distribution(
     a: Sequence[float],
     b: Sequence[float],
@@ -30,9 +56,11 @@ def bootstrap_distribution(
         raise ValueError(
             f"paired samples of one length needed, got {a.shape} and {b.shape}"
         )
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(a), size=(resamples, len(a)))  # (R, n)
-    return np.array([statistic(b[i]) - statistic(a[i]) for i in idx])
+
+    def diff(ab: np.ndarray) -> float:  # ab (n, 2): one row per pair
+        return statistic(ab[:, 1]) - statistic(ab[:, 0])
+
+    return bootstrap_statistic(np.stack([a, b], axis=1), diff, resamples, seed)
 
 
 def paired_bootstrap(
@@ -46,14 +74,14 @@ def paired_bootstrap(
     """``{"a", "b", "diff", "lo", "hi"}``: the statistic of each, their difference
     ``b - a`` and its percentile interval at ``level``."""
     dist = bootstrap_distribution(a, b, statistic, resamples, seed)
-    alpha = (1.0 - level) / 2.0
+    lo, hi = percentile_interval(dist, level)
     sa, sb = statistic(np.asarray(a, np.float64)), statistic(np.asarray(b, np.float64))
     return {
         "a": float(sa),
         "b": float(sb),
         "diff": float(sb - sa),
-        "lo": float(np.quantile(dist, alpha)),
-        "hi": float(np.quantile(dist, 1.0 - alpha)),
+        "lo": lo,
+        "hi": hi,
     }
 
 

@@ -7,9 +7,8 @@ the order reversed on every other repetition so that a steady drift hits both
 alike), each repetition gives one ratio, and the figure is the median of those
 ratios with a bootstrap interval and the load average seen during the pairs.
 
-The bootstrap is written here (a few lines of numpy) rather than shared with the
-evaluation's: that one resamples pairs of errors for an AUC difference, this one
-resamples repetitions for the median of a ratio.
+The bootstrap is the evaluation's (:mod:`common.bootstrap`): there it resamples
+pairs of errors for an AUC difference, here repetitions for the median of a ratio.
 """
 
 from __future__ import annotations
@@ -19,29 +18,18 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from common.bootstrap import bootstrap_statistic, percentile_interval
+
 #: Half-width (relative to the median) above which a ratio is flagged unstable:
 #: the bench says so instead of printing one bare number (issue 18's ±10 %).
 STABLE_WITHIN = 0.10
+#: Resamples of a ratio's median (a few repetitions; more resamples change nothing).
+BOOTSTRAP_RESAMPLES = 2000
 
 
 def load_average() -> float:
     """The host's 1-minute load average (runnable processes, all CPUs together)."""
     return float(os.getloadavg()[0])
-
-
-def bootstrap_median(
-    values: Sequence[float], resamples: int = 2000, level: float = 0.95, seed: int = 0
-) -> tuple[float, float]:
-    """Percentile interval at ``level`` of the median of ``values`` resampled with
-    replacement (``resamples`` draws of ``n`` values from one seeded generator)."""
-    v = np.asarray(values, dtype=np.float64)
-    if v.ndim != 1 or len(v) == 0:
-        raise ValueError(f"bootstrap_median: a non-empty 1-D sample, got {v.shape}")
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(v), size=(resamples, len(v)))  # (R, n)
-    medians = np.median(v[idx], axis=1)  # (R,)
-    alpha = (1.0 - level) / 2.0
-    return float(np.quantile(medians, alpha)), float(np.quantile(medians, 1 - alpha))
 
 
 def paired_ratio(
@@ -69,7 +57,9 @@ def paired_ratio(
         raise ValueError("paired_ratio: times must be positive")
     ratios = a / b
     median = float(np.median(ratios))
-    lo, hi = bootstrap_median(ratios, seed=seed)
+    lo, hi = percentile_interval(
+        bootstrap_statistic(ratios, np.median, BOOTSTRAP_RESAMPLES, seed)
+    )
     stable = bool(hi <= median * (1 + within) and lo >= median * (1 - within))
     return {
         "median": median,

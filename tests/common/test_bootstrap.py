@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
-from common.bootstrap import auc_differences, bootstrap_distribution, paired_bootstrap
+from common.bootstrap import (
+    auc_differences,
+    bootstrap_distribution,
+    bootstrap_statistic,
+    paired_bootstrap,
+    percentile_interval,
+)
 from common.metrics import auc_exact
 
 
@@ -55,3 +63,16 @@ def test_auc_differences_keys_and_values():
 def test_unpaired_lengths_fail():
     with pytest.raises(ValueError, match="paired"):
         bootstrap_distribution([1.0], [1.0, 2.0], np.mean)
+
+
+def test_one_sample_bootstrap_of_the_median_matches_enumerated_resamples():
+    # n = 4: all 4^4 resamples are equally likely; the bootstrap's quantiles must
+    # agree with those of the enumerated distribution of medians (the bench's use).
+    values = [1.0, 2.0, 4.0, 8.0]
+    exact = [np.median(c) for c in itertools.product(values, repeat=4)]
+    dist = bootstrap_statistic(values, np.median, resamples=20000)
+    lo, hi = percentile_interval(dist, level=0.5)
+    assert lo == pytest.approx(np.quantile(exact, 0.25), abs=0.3)
+    assert hi == pytest.approx(np.quantile(exact, 0.75), abs=0.3)
+    with pytest.raises(ValueError, match="non-empty"):
+        bootstrap_statistic([], np.median)

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
 
-from learner.bench.paired import bootstrap_median, interleave, paired_ratio
+from learner.bench.paired import interleave, paired_ratio
 
 
 def test_paired_ratio_of_three_repetitions_by_hand():
@@ -45,16 +43,6 @@ def test_pairing_cancels_a_drift_that_hits_both_sides():
     r = paired_ratio(2.0 * drift, drift)
     assert r["median"] == 2.0 and (r["lo"], r["hi"]) == (2.0, 2.0)
     assert r["stable"] is True
-
-
-def test_bootstrap_median_matches_enumerated_resamples():
-    # n = 4: all 4^4 resamples are equally likely; the bootstrap's quantiles must
-    # agree with those of the enumerated distribution of medians.
-    values = [1.0, 2.0, 4.0, 8.0]
-    exact = [np.median(c) for c in itertools.product(values, repeat=4)]
-    lo, hi = bootstrap_median(values, resamples=20000, level=0.5)
-    assert lo == pytest.approx(np.quantile(exact, 0.25), abs=0.3)
-    assert hi == pytest.approx(np.quantile(exact, 0.75), abs=0.3)
 
 
 def test_paired_ratio_rejects_unpaired_or_empty_input():
