@@ -37,7 +37,7 @@ import psutil
 import pytest
 import torch
 
-from tests.helpers.chaos import differing_steps
+from tests.helpers.chaos import differing_steps, differing_weights
 from tests.helpers.configs import FAST
 
 pytestmark = [pytest.mark.slow, pytest.mark.ray]
@@ -345,9 +345,7 @@ def test_lost_node_stops_with_a_message_and_resumes_exactly(cluster, tmp_path):
     assert p.wait(timeout=600) == 0, p.stderr.read()
     lost_s = time.time() - t_lost
     assert differing_steps(calm, lost) == {}
-    a = torch.load(calm / "weights" / "superpoint.pth", weights_only=True)
-    b = torch.load(lost / "weights" / "superpoint.pth", weights_only=True)
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert differing_weights(calm, lost) == []
     print(
         f"lost node: {killed} processes killed, the run stopped "
         f"{stopped_after:.0f} s later at its checkpoint of step {saved}; resumed "

@@ -168,6 +168,20 @@ def differing_steps(a: Path, b: Path) -> dict[int, list[str]]:
     return out
 
 
+def differing_weights(a: Path, b: Path, name: str = "superpoint.pth") -> list[str]:
+    """The tensors of two runs' final weights (``weights/<name>``) that are not
+    bit-identical (a key present in one run only counts as differing)."""
+    import torch  # the helpers above are used by tests that never load torch
+
+    wa = torch.load(a / "weights" / name, weights_only=True)
+    wb = torch.load(b / "weights" / name, weights_only=True)
+    return sorted(
+        k
+        for k in wa.keys() | wb.keys()
+        if k not in wa or k not in wb or not torch.equal(wa[k], wb[k])
+    )
+
+
 def timed(fn, *args, **kwargs):
     t0 = time.perf_counter()
     out = fn(*args, **kwargs)

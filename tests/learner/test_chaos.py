@@ -9,12 +9,18 @@ from __future__ import annotations
 import json
 
 import pytest
-import torch
 
 from common.config import load_config
 from learner import train
 from rollout.actor import RolloutPool
-from tests.helpers.chaos import Chaos, Recorder, differing_steps, metric_lines, timed
+from tests.helpers.chaos import (
+    Chaos,
+    Recorder,
+    differing_steps,
+    differing_weights,
+    metric_lines,
+    timed,
+)
 from tests.helpers.configs import FAST
 
 pytestmark = pytest.mark.slow
@@ -41,10 +47,6 @@ def _run(tmp_path, name: str, on_submit=None):
     finally:
         recorder.close()
     return run_dir, recorder, seconds
-
-
-def _weights(run_dir):
-    return torch.load(run_dir / "weights" / "superpoint.pth", weights_only=True)
 
 
 def test_killed_actors_and_evaluator_change_no_number(tmp_path, ray_local):
@@ -74,8 +76,7 @@ def test_killed_actors_and_evaluator_change_no_number(tmp_path, ray_local):
     # with the numbers of the undisturbed run.
     assert sorted(wild_evals) == sorted(calm_evals) == [2, 4, 6]
     assert wild_evals == calm_evals
-    a, b = _weights(calm), _weights(wild)
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert differing_weights(calm, wild) == []
     summary = json.loads((wild / "summary.json").read_text())
     assert summary["validation_gaps"] == []
     assert summary["actor_restarts"] == wild_rec.stats.restarts

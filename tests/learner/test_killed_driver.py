@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.helpers.chaos import differing_steps
+from tests.helpers.chaos import differing_steps, differing_weights
 from tests.helpers.configs import FAST
 
 pytestmark = pytest.mark.slow
@@ -91,9 +91,7 @@ def test_driver_killed_inside_a_step_resumes_bit_identically(tmp_path):
     killed_s = time.perf_counter() - t0
     assert [r["step"] for r in _steps(killed)] == list(range(1, ITERATIONS + 1))
     assert differing_steps(straight, killed) == {}, seed
-    a = torch.load(straight / "weights" / "superpoint.pth", weights_only=True)
-    b = torch.load(killed / "weights" / "superpoint.pth", weights_only=True)
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert differing_weights(straight, killed) == []
     print(
         f"killed {delay:.2f} s ({delay / step_s:.0%} of a step) after step 4 "
         f"(seed {seed}); {logged} steps logged at the kill, resumed from step 3; "
