@@ -20,7 +20,25 @@ FORMATS = ("yi", "pairs", "colmap", "nerf", "synthetic")
 
 
 @dataclass(frozen=True)
-class EvalConfig:
+class FeatureOptions:
+    """The fields every evaluation stage (pose, homography, SfM) shares: which
+    networks, and the test procedure's detection. A stage's config inherits them."""
+
+    features: tuple[str, ...] = ()
+    """Methods, each ``NAME[:WEIGHTS]`` with NAME xfeat, superpoint, disk or
+    rootsift."""
+    weights: str | None = None
+    """Weights of the single --features method given without inline weights."""
+    max_keypoints: int = 2000
+    """Key points kept per image (strongest first; SIFT features for rootsift)."""
+    nms_radius: int = 4
+    """Non-maximum suppression radius of the test procedure, pixels."""
+    device: str = "auto"
+    """auto (CUDA when present), cpu or cuda."""
+
+
+@dataclass(frozen=True)
+class EvalConfig(FeatureOptions):
     data: tuple[str, ...] = ()
     """Data folders, each ``[outdoor:|indoor:][FORMAT:]PATH`` with FORMAT yi, pairs,
     colmap or nerf (``synthetic`` as PATH with --format synthetic); untagged
@@ -31,11 +49,6 @@ class EvalConfig:
     pairs_with_gt.txt: pairs; transforms.json: nerf; a COLMAP model: colmap)."""
     vis_threshold: float = 0.05
     """Yi layout only: keep pairs whose covisibility exceeds this."""
-    features: tuple[str, ...] = ()
-    """Methods, each ``NAME[:WEIGHTS]`` with NAME xfeat, superpoint, disk or
-    rootsift."""
-    weights: str | None = None
-    """Weights of the single --features method given without inline weights."""
     estimator: str = "opencv-ransac"
     """Robust estimator: opencv-ransac, opencv-magsac, poselib or ngransac."""
     ngransac_weights: str | None = None
@@ -46,18 +59,12 @@ class EvalConfig:
     """Evaluate at most this many pairs per folder (the first ones)."""
     output: str = "results.json"
     """results.json path; the table (.md) and the plot (.png) go beside it."""
-    max_keypoints: int = 2000
-    """Key points kept per image (strongest first; SIFT features for rootsift)."""
     detection: str = "paper"
     """Detection of the networks: ``paper`` (threshold 0.00015, NMS 4, border 4,
     top-k) or ``native`` (XFeat's own: threshold 0.05, 5x5 NMS, score = key-point
     probability x reliability, top-k; xfeat methods only)."""
-    nms_radius: int = 4
-    """Non-maximum suppression radius of the test procedure, pixels."""
     seed: int = 0
     """Seed of the estimators' randomness (per pair, independent of order)."""
-    device: str = "auto"
-    """auto (CUDA when present), cpu or cuda."""
     workers: int = 0
     """Ray actors evaluating pairs in parallel (one copy of the networks each); 0
     evaluates in this process. The records are the same either way."""

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import ast
 import inspect
+import textwrap
 import types
 import typing
 from dataclasses import MISSING, dataclass, fields
@@ -118,22 +119,26 @@ def parse_value(value: Any, hint: Any, none_words: tuple[str, ...] = ()) -> Any:
 
 
 def field_docs(cls: type) -> dict[str, str]:
-    """The docstring under each field of a dataclass, read from its source."""
-    try:
-        src = inspect.getsource(cls)
-    except (OSError, TypeError):
-        return {}
+    """The docstring under each field of a dataclass, read from its source (and
+    its bases' sources, so an inherited field keeps its docstring)."""
     docs: dict[str, str] = {}
-    body = ast.parse(src).body[0].body
-    for prev, node in zip(body, body[1:], strict=False):
-        if (
-            isinstance(prev, ast.AnnAssign)
-            and isinstance(prev.target, ast.Name)
-            and isinstance(node, ast.Expr)
-            and isinstance(node.value, ast.Constant)
-            and isinstance(node.value.value, str)
-        ):
-            docs[prev.target.id] = node.value.value.strip()
+    for klass in reversed(cls.__mro__):
+        if klass is object:
+            continue
+        try:
+            src = inspect.getsource(klass)
+        except (OSError, TypeError):
+            continue
+        body = ast.parse(textwrap.dedent(src)).body[0].body
+        for prev, node in zip(body, body[1:], strict=False):
+            if (
+                isinstance(prev, ast.AnnAssign)
+                and isinstance(prev.target, ast.Name)
+                and isinstance(node, ast.Expr)
+                and isinstance(node.value, ast.Constant)
+                and isinstance(node.value.value, str)
+            ):
+                docs[prev.target.id] = node.value.value.strip()
     return docs
 
 

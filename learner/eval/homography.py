@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from common import flags
 from common.data.io import read_image, resize_pair
-from common.eval_spec import parse_methods
+from common.eval_spec import FeatureOptions, parse_methods
 from common.evaluation import build_method
 from common.homography import (
     D2NET_EXCLUDED,
@@ -64,16 +64,11 @@ GROUPS = ("illumination", "viewpoint")
 
 
 @dataclass(frozen=True)
-class HomographyEvalConfig:
+class HomographyEvalConfig(FeatureOptions):
     images: str | None = None
     """Folder of images; each becomes a generated sequence (reference + 5 warps)."""
     hpatches: str | None = None
     """HPatches root (or one sequence folder): 1.ppm..6.ppm and H_1_2..H_1_6."""
-    features: tuple[str, ...] = ()
-    """Methods, each ``NAME[:WEIGHTS]`` with NAME xfeat, superpoint, disk or
-    rootsift."""
-    weights: str | None = None
-    """Weights of the single --features method given without inline weights."""
     output: str = "homography.json"
     """Results path; the table (.md) and the MMA curves (.png) go beside it."""
     max_image_dim: int | None = None
@@ -85,14 +80,8 @@ class HomographyEvalConfig:
     """HPatches: keep the 8 high-resolution sequences that D2-Net leaves out."""
     save_sequences: str | None = None
     """--images: also write the generated sequences here in the HPatches layout."""
-    max_keypoints: int = 2000
-    """Key points kept per image (strongest first; SIFT features for rootsift)."""
-    nms_radius: int = 4
-    """Non-maximum suppression radius of the test procedure, pixels."""
     seed: int = 0
     """Seed of the generated sequences (sequence i uses [seed, i])."""
-    device: str = "auto"
-    """auto (CUDA when present), cpu or cuda."""
     progress: bool = True
     """Show a progress bar over sequences."""
 

@@ -45,7 +45,7 @@ from common import flags, sfm
 from common.data.errors import BadInputError
 from common.data.io import read_image, resize_pair
 from common.data.yi import read_calibration
-from common.eval_spec import parse_methods
+from common.eval_spec import FeatureOptions, parse_methods
 from common.evaluation import build_method
 from common.homography import extract_features, list_images, match_features
 from common.system import resolve_device
@@ -53,14 +53,9 @@ from learner.eval.report import feature_flags, write_report
 
 
 @dataclass(frozen=True)
-class SfmEvalConfig:
+class SfmEvalConfig(FeatureOptions):
     images: str | None = None
     """Folder of images, or a Yi et al. scene folder (images.txt + calibration.txt)."""
-    features: tuple[str, ...] = ()
-    """Methods, each ``NAME[:WEIGHTS]`` with NAME xfeat, superpoint, disk or
-    rootsift."""
-    weights: str | None = None
-    """Weights of the single --features method given without inline weights."""
     output: str = "sfm.json"
     """Results path; the table (.md) and <stem>_colmap/ (databases, models) beside."""
     max_image_dim: int | None = None
@@ -68,10 +63,6 @@ class SfmEvalConfig:
     the files' pixels); None: as is."""
     max_images: int | None = None
     """Use at most this many images (the first ones)."""
-    max_keypoints: int = 2000
-    """Key points kept per image (strongest first; SIFT features for rootsift)."""
-    nms_radius: int = 4
-    """Non-maximum suppression radius of the test procedure, pixels."""
     camera: str = "auto"
     """Camera prior: exif (COLMAP's reader: EXIF focal or 1.2 max(W, H)), yi (the
     scene's calibration, PINHOLE) or auto (yi for a Yi scene, else exif)."""
@@ -83,8 +74,6 @@ class SfmEvalConfig:
     """Seed of COLMAP's RANSAC and mapper."""
     num_threads: int = -1
     """COLMAP threads (-1: all cores)."""
-    device: str = "auto"
-    """auto (CUDA when present), cpu or cuda."""
     progress: bool = True
     """Show progress bars (features, matching, registration)."""
     verbose: bool = False

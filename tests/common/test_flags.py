@@ -10,7 +10,13 @@ from dataclasses import dataclass
 
 import pytest
 
-from common.flags import add_arguments, field_type, from_namespace, parse_value
+from common.flags import (
+    add_arguments,
+    field_docs,
+    field_type,
+    from_namespace,
+    parse_value,
+)
 
 
 @dataclass(frozen=True)
@@ -27,6 +33,12 @@ class Small:
     """Go fast."""
     either: str | int = "x"
     """An int when it reads as one."""
+
+
+@dataclass(frozen=True)
+class Larger(Small):
+    extra: int = 1
+    """One more."""
 
 
 def _parse(*argv: str) -> Small:
@@ -112,3 +124,16 @@ def test_every_stage_takes_its_defaults_from_its_dataclass(name):
     got = from_namespace(cls, parser.parse_args(argv))
     given = {argv[i][2:].replace("-", "_"): argv[i + 1] for i in range(0, len(argv), 2)}
     assert got == cls(**given)
+
+
+def test_an_inherited_field_keeps_its_docstring_as_help(capsys):
+    assert field_docs(Larger) == {**field_docs(Small), "extra": "One more."}
+    assert field_docs(Larger)["count"] == "How many."
+    parser = argparse.ArgumentParser(prog="larger")
+    add_arguments(parser, Larger)
+    text = " ".join(parser.format_help().split())
+    assert "--count COUNT How many. (default: 3)" in text
+    assert "--extra EXTRA One more. (default: 1)" in text
+    assert from_namespace(Larger, parser.parse_args(["--count", "5"])) == Larger(
+        count=5
+    )
