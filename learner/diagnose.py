@@ -24,11 +24,13 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from common import flags
 from common.config import Config, load_config, preset_path, with_overrides
 from common.data import build_dataset
 from common.data.errors import BadInputError
@@ -42,6 +44,24 @@ from rollout.pool import make_pool
 COMMAND = "diagnose"
 HELP = "gradient SNR per parameter group; training vs test key-point distribution"
 WHATS = ("snr", "keypoints")
+
+
+@dataclass(frozen=True)
+class DiagnoseConfig:
+    what: str = "snr"
+    """Which measurement: snr or keypoints."""
+    config: str | None = None
+    """Training YAML or preset whose run is measured."""
+    overrides: tuple[str, ...] = ()
+    """KEY=VALUE overrides of that training configuration, as rfp train --set."""
+    split: str = "train"
+    """Pairs from the training (train) or validation (val) data."""
+    pairs: int = 8
+    """Pairs, spread evenly over the split."""
+    estimates: int = 8
+    """snr: independent one-pair REINFORCE estimates per pair."""
+    output: str = "diagnose"
+    """Output folder."""
 
 
 def spread_pairs(dataset, count: int) -> list:
@@ -169,22 +189,25 @@ def keypoints_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def run(args: argparse.Namespace) -> Path:
-    path = preset_path(args.config) if args.config else None
-    config = load_config(path, args.overrides)
+def main(cfg: DiagnoseConfig) -> Path:
+    """Run ``rfp diagnose``; returns the JSON path (tables beside it)."""
+    if cfg.what not in WHATS:
+        raise ValueError(f"what: {cfg.what!r}; choices: {', '.join(WHATS)}")
+    path = preset_path(cfg.config) if cfg.config else None
+    config = load_config(path, cfg.overrides)
     config = _in_process(config)
-    out = Path(args.output)
+    out = Path(cfg.output)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.train.seed)
-    pairs = spread_pairs(build_dataset(config.data, args.split), args.pairs)
-    if args.what == "snr":
-        result = measure_snr(config, pairs, args.estimates)
-        result["config"] = {"preset": args.config, "overrides": args.overrides}
+    pairs = spread_pairs(build_dataset(config.data, cfg.split), cfg.pairs)
+    if cfg.what == "snr":
+        result = measure_snr(config, pairs, cfg.estimates)
+        result["config"] = {"preset": cfg.config, "overrides": list(cfg.overrides)}
         result["pairs"] = [f"{p.scene}/{p.name}" for p in pairs]
         (out / "snr.json").write_text(json.dumps(result, indent=1))
         table = snr_table(result)
         (out / "snr.md").write_text(table + "\n")
-        plot_snr(result, out / "snr.png", " ".join(args.overrides)[:150])
+        plot_snr(result, out / "snr.png", " ".join(cfg.overrides)[:150])
         print(table)
         return out / "snr.json"
     result = measure_keypoints(config, pairs)
@@ -201,11 +224,18 @@ def _in_process(config: Config) -> Config:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    a = parser.add_argument
-    a("--what", choices=WHATS, required=True, help="which measurement")
-    a("--config", help="training YAML or preset whose run is measured")
-    a("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    a("--split", choices=("train", "val"), default="train", help="pairs from")
-    a("--pairs", type=int, default=8, help="pairs, spread over the split")
-    a("--estimates", type=int, default=8, help="snr: estimates per pair")
-    a("--output", default="diagnose", help="output folder")
+    """The ``rfp diagnose`` flags: one per config field."""
+    flags.add_arguments(
+        parser,
+        DiagnoseConfig,
+        repeat=("overrides",),
+        custom={
+            "what": {"choices": WHATS, "required": True},
+            "overrides": {"names": ["--set"], "metavar": "KEY=VALUE"},
+            "split": {"choices": ("train", "val")},
+        },
+    )
+
+
+def config_from_args(args: argparse.Namespace) -> DiagnoseConfig:
+    return flags.from_namespace(DiagnoseConfig, args)

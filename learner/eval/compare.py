@@ -15,13 +15,31 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
+from common import flags
 from common.bootstrap import auc_differences
 from common.metrics import scene_summary
 
 COMMAND = "compare"
 HELP = "paired bootstrap of the AUC difference of two evaluated methods"
+
+
+@dataclass(frozen=True)
+class CompareConfig:
+    a: str = ""
+    """Reference method: LABEL (of --results) or FILE:LABEL."""
+    b: str = ""
+    """Compared method: LABEL (of --results) or FILE:LABEL."""
+    results: str | None = None
+    """results.json holding both methods (or give FILE:LABEL)."""
+    resamples: int = 10_000
+    """Bootstrap resamples."""
+    seed: int = 0
+    """Seed of the resampling."""
+    output: str = "compare.json"
+    """Output JSON; the markdown table goes beside it."""
 
 
 def load_method(spec: str, default_file: str | None) -> tuple[str, dict]:
@@ -101,24 +119,33 @@ def markdown(result: dict, label_a: str, label_b: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run(args: argparse.Namespace) -> Path:
-    label_a, a = load_method(args.a, args.results)
-    label_b, b = load_method(args.b, args.results)
-    result = compare(a, b, args.resamples, args.seed)
-    out = Path(args.output)
+def main(cfg: CompareConfig) -> Path:
+    """Run ``rfp compare``; returns the JSON path (the table beside it)."""
+    if not cfg.a or not cfg.b:
+        raise ValueError("a and b: both methods are needed (LABEL or FILE:LABEL)")
+    label_a, a = load_method(cfg.a, cfg.results)
+    label_b, b = load_method(cfg.b, cfg.results)
+    result = compare(a, b, cfg.resamples, cfg.seed)
+    out = Path(cfg.output)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"a": args.a, "b": args.b, "scenes": result}, indent=1))
-    table = markdown(result, args.a, args.b)
+    out.write_text(json.dumps({"a": cfg.a, "b": cfg.b, "scenes": result}, indent=1))
+    table = markdown(result, cfg.a, cfg.b)
     out.with_suffix(".md").write_text(table)
     print(table)
     return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    a = parser.add_argument
-    a("--results", help="results.json holding both methods (or use FILE:LABEL)")
-    a("--a", required=True, help="reference method: LABEL or FILE:LABEL")
-    a("--b", required=True, help="compared method: LABEL or FILE:LABEL")
-    a("--resamples", type=int, default=10_000, help="bootstrap resamples")
-    a("--seed", type=int, default=0, help="seed of the resampling")
-    a("--output", default="compare.json", help="output JSON (table beside it)")
+    """The ``rfp compare`` flags: one per config field."""
+    flags.add_arguments(
+        parser,
+        CompareConfig,
+        custom={
+            "a": {"required": True, "metavar": "[FILE:]LABEL"},
+            "b": {"required": True, "metavar": "[FILE:]LABEL"},
+        },
+    )
+
+
+def config_from_args(args: argparse.Namespace) -> CompareConfig:
+    return flags.from_namespace(CompareConfig, args)

@@ -103,6 +103,8 @@ STAGES = {
     "learner.reconstruct": ("ReconstructConfig", None),
     "learner.bench.bench": ("BenchConfig", "learner.bench.config"),
     "learner.ngransac.init": ("NGRansacInitConfig", "learner.ngransac.config"),
+    "learner.diagnose": ("DiagnoseConfig", None),
+    "learner.eval.compare": ("CompareConfig", None),
 }
 #: Flags a stage requires, with a value.
 REQUIRED = {
@@ -110,6 +112,8 @@ REQUIRED = {
     "learner.eval.homography": ["--images", "d"],
     "learner.eval.sfm": ["--images", "d"],
     "learner.reconstruct": ["--images", "d", "--output", "o"],
+    "learner.diagnose": ["--what", "snr"],
+    "learner.eval.compare": ["--a", "x", "--b", "y"],
 }
 
 

@@ -54,3 +54,23 @@ def test_load_method_names_the_missing_label(tmp_path):
     assert load_method("xfeat:main", str(path)) == ("xfeat:main", {"s": []})
     with pytest.raises(ValueError, match="methods: xfeat:main"):
         load_method(f"{path}:disk", None)
+
+
+def test_the_command_line_writes_the_json_and_the_table(tmp_path, capsys):
+    from learner.cli import main
+
+    path = tmp_path / "r.json"
+    a = _records([1.0, 30.0, 4.0], ["p", "q", "r"])
+    b = _records([0.5, 8.0, 4.0], ["p", "q", "r"])
+    methods = {"xfeat": {"pairs": {"s": a}}, "xfeat:rfp": {"pairs": {"s": b}}}
+    path.write_text(json.dumps({"methods": methods}))
+    out = tmp_path / "cmp.json"
+    argv = ["compare", "--results", str(path), "--a", "xfeat", "--b", "xfeat:rfp"]
+    assert main([*argv, "--resamples", "50", "--output", str(out)]) == out
+    saved = json.loads(out.read_text())
+    want = auc_exact([0.5, 8.0, 4.0], (10,))["10"] - auc_exact([1, 30, 4], (10,))["10"]
+    assert saved["scenes"]["all"]["auc"]["auc@10"]["diff"] == pytest.approx(want)
+    assert "| all |" in out.with_suffix(".md").read_text()
+    with pytest.raises(SystemExit):
+        main(["compare", "--a", "xfeat"])
+    assert "--b" in capsys.readouterr().err
