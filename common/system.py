@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import resource
+import threading
 from collections.abc import Iterator
 from typing import Any
 
@@ -30,20 +31,34 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+#: Per thread (the CPU's float mode is a per-thread register): how deep in
+#: :func:`flush_denormals` blocks this thread is.
+_flush = threading.local()
+
+
 @contextlib.contextmanager
 def flush_denormals() -> Iterator[None]:
-    """Flush denormal floats to zero on the CPU while the block runs (off after).
+    """Flush denormal floats to zero on the CPU while the block runs (off after the
+    outermost block: blocks nest, so the black box run inside the learner's block
+    leaves it on).
 
     DISK's logits span hundreds of units, so its softmax gradients underflow into
     denormals, which CPUs process far slower: measured at 240x320, the backward
-    pass took 3.8 s with them and 2.1 s flushed (SuperPoint: no change). Nothing
-    the learner computes is that small on purpose.
+    pass took 3.8 s with them and 2.1 s flushed (SuperPoint: no change). OpenCV's
+    RANSAC meets them too: on real training matches a run took 194 ms without and
+    134 ms with (results identical on all 54 runs checked, issue 18). Nothing the
+    learner or the black box computes is that small on purpose.
     """
-    torch.set_flush_denormal(True)
+    depth = getattr(_flush, "depth", 0)
+    if depth == 0:
+        torch.set_flush_denormal(True)
+    _flush.depth = depth + 1
     try:
         yield
     finally:
-        torch.set_flush_denormal(False)
+        _flush.depth = depth
+        if depth == 0:
+            torch.set_flush_denormal(False)
 
 
 def limit_to_one_thread() -> Any:

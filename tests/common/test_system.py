@@ -36,6 +36,15 @@ def test_flush_denormals_only_inside_the_block():
     assert (tiny * 1.0).item() != 0.0
 
 
+def test_flush_denormals_nests_and_stays_on_until_the_outermost_block_ends():
+    tiny = torch.tensor([1e-40], dtype=torch.float32)
+    with flush_denormals():
+        with flush_denormals():  # e.g. the in-process black box inside the learner
+            assert (tiny * 1.0).item() == 0.0
+        assert (tiny * 1.0).item() == 0.0
+    assert (tiny * 1.0).item() != 0.0
+
+
 def _vm_hwm_mb() -> float:
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
