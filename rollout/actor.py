@@ -12,21 +12,18 @@ from __future__ import annotations
 import os
 import secrets
 import shutil
-import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import ray
 import torch
 
 from common.config import Config, ConfigError, EstimatorConfig
-from common.errors import RunStopped
 from common.eval_spec import EvalConfig
 from common.system import SINGLE_THREAD_ENV, peak_rss_mb
 from common.types import RolloutResult, RolloutTask
+from rollout.dispatch import PoolStats, Stall, split_chunks
 from rollout.evaluator import PairEvaluator, ValidationWorker
 from rollout.resources import check_memory
 from rollout.worker import RolloutWorker
@@ -314,14 +311,6 @@ class AsyncValidator:
         ray.kill(self.actor)
 
 
-def split_chunks(n: int, parts: int) -> list[tuple[int, int]]:
-    """Contiguous ``[start, stop)`` ranges of ``n`` items over ``parts`` actors."""
-    bounds = np.linspace(0, n, parts + 1).round().astype(int)
-    return [
-        (int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a
-    ]
-
-
 #: Seconds a wait for actors lasts before the pool checks whether the cluster can
 #: still place them (a chunk of runs takes well under this).
 POLL_S = 5.0
@@ -337,66 +326,6 @@ def shortfall(demand: dict[str, float]) -> str | None:
         if have.get(name, 0.0) < need
     ]
     return ", ".join(lack) or None
-
-
-class Stall:
-    """Time since a wait stopped making progress while the cluster could not place
-    the actors waited for; past ``timeout_s`` the run stops (:class:`RunStopped`).
-
-    Ray keeps the calls of an actor whose node died and re-creates the actor as
-    soon as some node offers its resources: a node that comes back in time costs
-    the wait only, and the results are the ones an undisturbed run gets.
-    """
-
-    def __init__(self, demand: dict[str, float], timeout_s: float, what: str):
-        self.demand, self.timeout_s, self.what = demand, timeout_s, what
-        self.since: float | None = None
-        self.waited_s = 0.0
-
-    def check(self) -> None:
-        lack = shortfall(self.demand)
-        now = time.monotonic()
-        if lack is None:
-            self.since = None  # slow, not stuck: every actor can be placed
-            return
-        if self.since is None:
-            self.since = now
-            print(
-                f"rollout: {self.what} wait for actors the cluster cannot place: "
-                f"it lacks {lack} (a node lost?); waiting up to "
-                f"{self.timeout_s:g} s for it to come back",
-                file=sys.stderr,
-                flush=True,
-            )
-            return
-        self.waited_s = now - self.since
-        if self.waited_s > self.timeout_s:
-            raise RunStopped(
-                f"the rollout actors are lost and the Ray cluster cannot re-create "
-                f"them: it lacks {lack} for {self.waited_s:.0f} s "
-                f"(train.node_timeout_s={self.timeout_s:g}); their node is gone. "
-                "Start a node that offers these resources, then resume the run"
-            )
-
-    def reset(self) -> None:
-        self.since = None
-
-
-@dataclass
-class PoolStats:
-    calls: int = 0
-    restarts: int = 0
-    resubmitted: int = 0
-    #: Calls that Ray's memory monitor killed (also counted in ``restarts``).
-    oom_kills: int = 0
-    #: Results received, and tasks dispatched, over every gather so far.
-    returned: int = 0
-    dispatched: int = 0
-    #: Busy seconds of each actor in the last :meth:`RolloutPool.gather`.
-    busy_s: list[float] = field(default_factory=list)
-    #: Busy seconds of each actor over every gather so far (a training step has
-    #: one gather per micro-batch: its utilisation is the difference).
-    busy_total_s: list[float] = field(default_factory=list)
 
 
 class RolloutPool:
@@ -426,7 +355,7 @@ class RolloutPool:
         if resource:
             options["resources"] = {resource: 1}
             self.demand[resource] = float(num_actors)
-        self.stall = Stall(self.demand, node_timeout_s, "a step's")
+        self.stall = Stall(self._lacking, node_timeout_s, "a step's")
         self.actors = [
             RolloutActor.options(**options).remote(cfg) for _ in range(num_actors)
         ]
@@ -444,9 +373,12 @@ class RolloutPool:
     def info_refs(self) -> list:
         return [a.info.remote() for a in self.actors]
 
+    def _lacking(self) -> str | None:
+        return shortfall(self.demand)
+
     def _get_all(self, refs: list, what: str) -> list:
         """``ray.get(refs)``, checking the cluster can place the actors meanwhile."""
-        stall = Stall(self.demand, self.stall.timeout_s, f"the pool's {what}:")
+        stall = Stall(self._lacking, self.stall.timeout_s, f"the pool's {what}:")
         left = list(refs)
         while left:
             _, left = ray.wait(left, num_returns=len(left), timeout=POLL_S)

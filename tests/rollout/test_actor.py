@@ -10,7 +10,7 @@ import psutil
 import pytest
 
 from common.config import EstimatorConfig
-from rollout.actor import RolloutPool, split_chunks
+from rollout.actor import RolloutPool
 from rollout.worker import RolloutWorker
 from tests.common.test_estimators import make_scene
 from tests.rollout.test_worker import task_from
@@ -23,12 +23,6 @@ def _tasks(n: int, num: int = 300) -> list:
         t.pair_id, t.run_id = i // 9, i % 9
         tasks.append(t)
     return tasks
-
-
-def test_split_chunks_covers_everything_once():
-    assert split_chunks(10, 3) == [(0, 3), (3, 7), (7, 10)]
-    assert split_chunks(2, 4) == [(0, 1), (1, 2)]
-    assert split_chunks(0, 2) == []
 
 
 def test_pool_matches_in_process_results_in_order(ray_local):
