@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -25,38 +24,8 @@ from common.models.ngransac import ngransac_inputs
 from common.types import Pair, RolloutResult, RolloutTask
 from learner.optim import make_optimizer, trainable_parameters
 from learner.reinforce import reinforce_surrogate
+from learner.samples import PairSample, Replay
 from learner.snr import RunningSNR, flat_group_grads
-
-
-@dataclass
-class PairSample:
-    """One pair's samples with their graph, waiting for the black-box losses.
-
-    ``logp_kpts`` ``(n_X,)``, ``logp_matches`` ``(n_X, n_M)``; ``log_weights`` holds
-    NG-RANSAC's per-run log weights ``(k,)`` (differentiable) when it is used.
-    """
-
-    pair_id: int
-    logp_kpts: torch.Tensor
-    logp_matches: torch.Tensor
-    num_mnn: list[int]
-    num_drawn: list[int]
-    log_weights: list[torch.Tensor | None] = field(default_factory=list)
-    replay: Replay | None = None
-
-
-@dataclass
-class Replay:
-    """What a sample drawn without a graph drew, so that :meth:`Learner.rebuild`
-    can compute its log-probabilities with the weights of the step that uses it
-    (``train.max_staleness = 1``: drawn one update earlier)."""
-
-    pair: Pair
-    kpt_idx: list[torch.Tensor]  # per image: flat pixel indices (S, N)
-    mnn: list[tuple[torch.Tensor, torch.Tensor]]  # per key-point sample: idx0, idx1
-    draws: list[torch.Tensor]  # per key-point sample: (n_M, k) into its MNN list
-    # per key-point sample: NG-RANSAC's inputs m0 (K, 2), m1 (K, 2), ratio (K,)
-    ngransac_inputs: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
 class Learner:

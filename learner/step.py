@@ -14,8 +14,9 @@ from common.data.errors import BadInputError
 from common.system import peak_rss_mb
 from common.types import Pair
 from learner.control import shuffle_losses
-from learner.learner import Learner, PairSample
+from learner.learner import Learner
 from learner.metrics import step_metrics
+from learner.samples import PairSample
 
 
 class PairStream:

@@ -1,0 +1,43 @@
+"""What the learner keeps of a pair between drawing its samples and receiving
+their black-box losses (:class:`PairSample`), and what a sample drawn without a
+graph needs to be rebuilt with newer weights (:class:`Replay`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from common.types import Pair
+
+
+@dataclass
+class PairSample:
+    """One pair's samples with their graph, waiting for the black-box losses.
+
+    ``logp_kpts`` ``(n_X,)``, ``logp_matches`` ``(n_X, n_M)``; ``log_weights`` holds
+    NG-RANSAC's per-run log weights ``(k,)`` (differentiable) when it is used.
+    """
+
+    pair_id: int
+    logp_kpts: torch.Tensor
+    logp_matches: torch.Tensor
+    num_mnn: list[int]
+    num_drawn: list[int]
+    log_weights: list[torch.Tensor | None] = field(default_factory=list)
+    replay: Replay | None = None
+
+
+@dataclass
+class Replay:
+    """What a sample drawn without a graph drew, so that :meth:`Learner.rebuild`
+    can compute its log-probabilities with the weights of the step that uses it
+    (``train.max_staleness = 1``: drawn one update earlier)."""
+
+    pair: Pair
+    kpt_idx: list[torch.Tensor]  # per image: flat pixel indices (S, N)
+    mnn: list[tuple[torch.Tensor, torch.Tensor]]  # per key-point sample: idx0, idx1
+    draws: list[torch.Tensor]  # per key-point sample: (n_M, k) into its MNN list
+    # per key-point sample: NG-RANSAC's inputs m0 (K, 2), m1 (K, 2), ratio (K,)
+    ngransac_inputs: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
