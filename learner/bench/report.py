@@ -280,6 +280,10 @@ HEADLINE = (
         "reference loop s/pair over ours pipelined (max_staleness 1, B pairs)",
     ),
     ("step_over_bound", "our step (B pairs, actors) over its bound"),
+    (
+        "step_over_bound_at_ceiling",
+        "our step over its bound with the black box at the ceiling's speed-up",
+    ),
     ("pipelined_step_over_bound", "pipelined step (B pairs) over the bound"),
     ("pipelined_over_synchronous", "pipelined step over the synchronous step"),
 )

@@ -274,6 +274,13 @@ def step_section(cfg: BenchConfig, pools: dict, plain: dict, dataset, bar) -> di
             step["plain_1"], step["plain_A"], loads
         )
         ratios["step_speedup_over_ceiling"] = paired_ratio(speedup, ceiling, loads)
+        # The bound with the black box at the speed A processes really get here
+        # (``ceiling`` x, not A x): the bound's ``/ A`` assumes cores that do not
+        # slow each other down, which a small VM does not give.
+        at_ceiling = 9 * B * t_bb / ceiling + B * t_L
+        ratios["step_over_bound_at_ceiling"] = paired_ratio(
+            step["ours_B"], at_ceiling, loads
+        )
         ratios["step_speedup_over_serial_ceiling"] = paired_ratio(
             speedup, amdahl, loads
         )

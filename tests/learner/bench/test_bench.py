@@ -219,6 +219,12 @@ def test_every_headline_ratio_is_the_median_of_its_paired_repetitions(report):
         ),
         "step_speedup_over_ceiling": speedup
         / np.divide(plain["plain_1"], plain["plain_A"]),
+        # The bound with the runs at the speed-up 2 plain processes got.
+        "step_over_bound_at_ceiling": _reps(rows["ours_B"], "step")
+        / (
+            9 * 2 * _reps(alone, "bb") / np.divide(plain["plain_1"], plain["plain_A"])
+            + _reps(alone, "learner")
+        ),
         # Amdahl: the in-process step's learner time in series with the runs.
         "step_speedup_over_serial_ceiling": speedup
         / (
