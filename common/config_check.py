@@ -10,6 +10,7 @@ from pathlib import Path
 
 from common.config import BASELINES, WANDB_MODES, Config, ConfigError
 from common.data import SOURCES
+from common.data.multi import split_entries
 from common.estimators import estimator_names
 from common.models.registry import BACKBONES
 
@@ -70,15 +71,31 @@ def config_problems(config: Config) -> list[str]:
     if d.source != "synthetic" and d.path is None:
         out.append(f"data.path: required for data.source={d.source}")
     paths = {
-        "data.path": d.path,
-        "data.val_path": d.val_path,
         "model.weights": m.weights,
         "estimator.ngransac_weights": e.ngransac_weights,
     }
     for key, path in paths.items():
         if path is not None and not Path(path).exists():
             out.append(f"{key}: {path} does not exist")
+    for key, text in (("data.path", d.path), ("data.val_path", d.val_path)):
+        out += _data_path_problems(key, text)
     return [p for p in out if p]
+
+
+def _data_path_problems(key: str, text: str | None) -> list[str]:
+    """Each folder of a data path (a comma-separated ``[FORMAT:]PATH`` list, as
+    ``data.source=multi`` and validation lists read it) that does not exist."""
+    if text is None:
+        return []
+    try:
+        entries = split_entries(text)
+    except ValueError as e:
+        return [f"{key}: {e}"]
+    return [
+        f"{key}: {path} does not exist"
+        for _, path in entries
+        if not Path(path).exists()
+    ]
 
 
 def check_config(config: Config) -> Config:

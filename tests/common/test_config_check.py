@@ -60,6 +60,30 @@ def test_every_problem_is_named_with_its_choices(tmp_path):
     assert check_config(fine) is fine
 
 
+def test_lists_of_data_folders_are_checked_folder_by_folder(tmp_path):
+    # data.source=multi and validation lists: [FORMAT:]PATH entries, commas between.
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    fine = with_overrides(
+        Config(),
+        data=dict(
+            source="multi", path=f"pairs:{a},colmap:{b}", val_path=f"{a},nerf:{b}"
+        ),
+    )
+    assert config_problems(fine) == []
+    bad = with_overrides(
+        Config(),
+        data=dict(
+            source="multi", path=f"pairs:{a},colmap:{tmp_path / 'c'}", val_path=f"{a},"
+        ),
+    )
+    assert config_problems(bad) == [
+        f"data.path: {tmp_path / 'c'} does not exist",
+        f"data.val_path: {str(a) + ','!r}: an empty entry in the list of data folders",
+    ]
+
+
 def test_a_bad_value_stops_training_before_ray_and_the_run_directory(tmp_path):
     run_dir = tmp_path / "run"
     config = load_config(
