@@ -11,6 +11,7 @@ import pytest
 from common.config import EstimatorConfig
 from common.estimators import REGISTRY, estimate, opencv_ransac, register
 from common.geometry import MAX_LOSS, normalize_points, pose_error, pose_loss
+from common.system import flush_denormals
 from common.types import RolloutResult, RolloutTask
 from rollout.worker import RolloutWorker, summarize
 from tests.common.test_estimators import ESTIMATORS, make_scene
@@ -173,6 +174,31 @@ def test_counts_pass_through(scene):
     finally:
         REGISTRY.pop(name)
     np.testing.assert_array_equal(res.counts, np.arange(300))
+
+
+def test_the_black_box_runs_with_denormals_flushed_and_leaves_the_mode_as_found(scene):
+    # OpenCV's RANSAC meets denormals on real matches and is 1.4x slower with
+    # them; every process that runs the black box must flush them, and a worker
+    # inside the learner's own flushed block must not turn flushing off.
+    name = "test-sees-float-mode"
+    tiny = np.array([1e-40], np.float32)  # a float32 denormal
+    seen = []
+
+    @register(name)
+    def sees_mode(pts0, pts1, cfg, log_weights, rng):
+        seen.append(float((tiny * np.float32(1.0))[0]))
+        return opencv_ransac(pts0, pts1, cfg, log_weights, rng)
+
+    try:
+        worker = RolloutWorker(EstimatorConfig(name=name), limit_threads=False)
+        worker.run_one(task_from(scene))
+        assert float((tiny * np.float32(1.0))[0]) != 0.0  # off again outside
+        with flush_denormals():
+            worker.run_one(task_from(scene))
+            assert float((tiny * np.float32(1.0))[0]) == 0.0  # still on inside
+    finally:
+        REGISTRY.pop(name)
+    assert seen == [0.0, 0.0]
 
 
 def result(loss: float, err: float, failed: bool = False, reason: str = ""):
