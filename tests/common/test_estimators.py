@@ -3,7 +3,6 @@ PoseLib): accuracy, degenerate input as failure values, thresholds, repeatabilit
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import poselib
 import pytest
@@ -21,62 +20,7 @@ from common.geometry import (
     pose_error,
     sampson_error_sq,
 )
-
-ESTIMATORS = ["opencv-ransac", "opencv-magsac", "poselib"]
-WIDTH, HEIGHT = 1024, 768
-
-
-def rotation(axis, degrees: float) -> np.ndarray:
-    axis = np.asarray(axis, dtype=np.float64)
-    return cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(degrees))[0]
-
-
-def make_scene(
-    num: int = 300,
-    outlier_frac: float = 0.3,
-    noise_px: float = 0.5,
-    seed: int = 0,
-) -> dict:
-    """Pixel correspondences of random 3D points seen by two cameras.
-
-    Camera 1 is rotated by 12 degrees and displaced by a baseline of 1.6 (points at
-    depth 2..6 in a 1024x768 image with focal length 800). The first
-    ``round(outlier_frac * num)`` matches are outliers: uniform pixels in image 1 at
-    least 10 px from the true epipolar line (checked in pixels with the fundamental
-    matrix, independently of Sampson errors).
-    Returns kpts0, kpts1 ``(K, 2)``, K0, K1, T_0to1 ``(4, 4)``, inlier ``(K,)``.
-    """
-    rng = np.random.default_rng(seed)
-    K0 = np.array([[800.0, 0, 512], [0, 800.0, 384], [0, 0, 1]])
-    K1 = np.array([[840.0, 0, 522], [0, 832.0, 379], [0, 0, 1]])
-    R = rotation([0.3, 1.0, 0.2], 12.0)
-    t = np.array([1.5, 0.2, 0.5])
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    F = np.linalg.inv(K1).T @ essential_from_pose(R, t) @ np.linalg.inv(K0)
-    kpts0, kpts1 = [], []
-    while len(kpts0) < num:
-        x = rng.uniform([0, 0], [WIDTH, HEIGHT])
-        X0 = np.linalg.solve(K0, [x[0], x[1], 1.0]) * rng.uniform(2.0, 6.0)
-        X1 = R @ X0 + t
-        p1 = K1 @ X1
-        p1 = p1[:2] / p1[2]
-        if X1[2] > 0.5 and 0 <= p1[0] < WIDTH and 0 <= p1[1] < HEIGHT:
-            kpts0.append(x)
-            kpts1.append(p1)
-    kpts0, kpts1 = np.array(kpts0), np.array(kpts1)
-    kpts0 += rng.normal(0, noise_px, kpts0.shape)
-    kpts1 += rng.normal(0, noise_px, kpts1.shape)
-    n_out = int(round(outlier_frac * num))
-    for i in range(n_out):
-        line = F @ [kpts0[i, 0], kpts0[i, 1], 1.0]
-        while True:
-            p = rng.uniform([0, 0], [WIDTH, HEIGHT])
-            if abs(line @ [p[0], p[1], 1.0]) / np.hypot(line[0], line[1]) > 10:
-                kpts1[i] = p
-                break
-    inlier = np.arange(num) >= n_out
-    return dict(kpts0=kpts0, kpts1=kpts1, K0=K0, K1=K1, T_0to1=T, inlier=inlier)
+from tests.helpers.scenes import ESTIMATORS, make_scene
 
 
 def normalised(scene: dict) -> tuple[np.ndarray, np.ndarray]:

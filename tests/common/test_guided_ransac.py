@@ -7,7 +7,6 @@ from __future__ import annotations
 from itertools import product
 from math import factorial
 
-import cv2
 import numpy as np
 import pytest
 import torch
@@ -15,7 +14,7 @@ from scipy.stats import chi2
 
 from common.config import EstimatorConfig
 from common.estimators import get_estimator
-from common.geometry import normalize_points, pose_error, sampson_error_sq
+from common.geometry import pose_error, sampson_error_sq
 from common.guided_ransac import (
     MIN_SET,
     draw_minimal_sets,
@@ -24,43 +23,7 @@ from common.guided_ransac import (
     ngransac,
     sampling_probabilities,
 )
-
-WIDTH, HEIGHT = 640, 480
-INTRINSICS = np.array([[520.0, 0, 320], [0, 520.0, 240], [0, 0, 1]])
-
-
-def synthetic_matches(num: int, outlier_frac: float, seed: int, noise_px=0.5):
-    """Normalised correspondences of random 3D points seen by two cameras.
-
-    A random pose per seed (rotation about 10 degrees, unit baseline mostly
-    sideways, points at depth 4..12), 0.5 px noise through ``INTRINSICS``; outliers
-    are uniform pixels in both images. Returns pts0, pts1 ``(K, 2)``, R, t, and the
-    ground-truth inlier mask ``(K,)``, shuffled.
-    """
-    rng = np.random.default_rng(seed)
-    R = cv2.Rodrigues(rng.normal(0.0, 0.1, 3))[0]
-    t = rng.normal(0.0, 1.0, 3) * [1.0, 1.0, 0.3]
-    t /= np.linalg.norm(t)
-    n_in = num - int(round(outlier_frac * num))
-    kpts0, kpts1 = [], []
-    while len(kpts0) < n_in:
-        x = rng.uniform([0, 0], [WIDTH, HEIGHT])
-        X0 = np.linalg.solve(INTRINSICS, [x[0], x[1], 1.0]) * rng.uniform(4.0, 12.0)
-        X1 = R @ X0 + t
-        p1 = INTRINSICS @ X1
-        p1 = p1[:2] / p1[2]
-        if X1[2] > 0.5 and 0 <= p1[0] < WIDTH and 0 <= p1[1] < HEIGHT:
-            kpts0.append(x)
-            kpts1.append(p1)
-    kpts0 = np.array(kpts0).reshape(-1, 2) + rng.normal(0, noise_px, (n_in, 2))
-    kpts1 = np.array(kpts1).reshape(-1, 2) + rng.normal(0, noise_px, (n_in, 2))
-    out0 = rng.uniform([0, 0], [WIDTH, HEIGHT], (num - n_in, 2))
-    out1 = rng.uniform([0, 0], [WIDTH, HEIGHT], (num - n_in, 2))
-    perm = rng.permutation(num)
-    pts0 = normalize_points(np.vstack([kpts0, out0])[perm], INTRINSICS)
-    pts1 = normalize_points(np.vstack([kpts1, out1])[perm], INTRINSICS)
-    inlier = (np.arange(num) < n_in)[perm]
-    return pts0, pts1, R, t, inlier
+from tests.helpers.scenes import synthetic_matches
 
 
 def max_error(result, R, t) -> float:

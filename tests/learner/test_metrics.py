@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from learner.metrics import flat_metrics, plain, step_metrics
-from tests.rollout.test_worker import result
+from tests.helpers.scenes import result
 
 
 def test_step_metrics_hand_computed():

@@ -12,8 +12,7 @@ import pytest
 from common.config import EstimatorConfig
 from rollout.actor import RolloutPool
 from rollout.worker import RolloutWorker
-from tests.common.test_estimators import make_scene
-from tests.rollout.test_worker import task_from
+from tests.helpers.scenes import make_scene, task_from
 
 
 def _tasks(n: int, num: int = 300) -> list:

@@ -13,9 +13,8 @@ import numpy as np
 from common.config import EstimatorConfig, load_config
 from rollout.pool import InProcessPool, make_pool
 from rollout.worker import RolloutWorker
-from tests.common.test_estimators import make_scene
 from tests.helpers.configs import FAST
-from tests.rollout.test_worker import task_from
+from tests.helpers.scenes import make_scene, task_from
 
 ROOT = Path(__file__).resolve().parents[2]
 

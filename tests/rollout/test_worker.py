@@ -12,25 +12,9 @@ from common.config import EstimatorConfig
 from common.estimators import REGISTRY, estimate, opencv_ransac, register
 from common.geometry import MAX_LOSS, normalize_points, pose_error, pose_loss
 from common.system import flush_denormals
-from common.types import RolloutResult, RolloutTask
+from common.types import RolloutTask
 from rollout.worker import RolloutWorker, summarize
-from tests.common.test_estimators import ESTIMATORS, make_scene
-
-
-def task_from(scene: dict, seed: int = 0, **kw) -> RolloutTask:
-    args = dict(
-        pair_id=3,
-        run_id=7,
-        kpts0=scene["kpts0"],
-        kpts1=scene["kpts1"],
-        K0=scene["K0"],
-        K1=scene["K1"],
-        T_0to1=scene["T_0to1"],
-        policy_version=11,
-        seed=seed,
-    )
-    args.update(kw)
-    return RolloutTask(**args)
+from tests.helpers.scenes import ESTIMATORS, make_scene, result, task_from
 
 
 @pytest.fixture(scope="module")
@@ -199,23 +183,6 @@ def test_the_black_box_runs_with_denormals_flushed_and_leaves_the_mode_as_found(
     finally:
         REGISTRY.pop(name)
     assert seen == [0.0, 0.0]
-
-
-def result(loss: float, err: float, failed: bool = False, reason: str = ""):
-    return RolloutResult(
-        pair_id=0,
-        run_id=0,
-        loss=loss,
-        err_R=err,
-        err_t=err / 2,
-        failed=failed,
-        reason=reason,
-        num_inliers=10,
-        inliers=np.zeros(0, bool),
-        gt_inlier_ratio=0.5,
-        policy_version=0,
-        time_s=0.1,
-    )
 
 
 def test_summarize_hand_computed():

@@ -21,7 +21,7 @@ from common.models.ngransac import (
     sampson_error_sq_torch,
     save_ngransac,
 )
-from tests.common.test_guided_ransac import synthetic_matches
+from tests.helpers.scenes import synthetic_matches
 
 WEIGHTS = Path(__file__).resolve().parents[3] / ".." / "shared" / "weights"
 PUBLIC = [
