@@ -93,7 +93,7 @@ def synthetic_matches(num: int, outlier_frac: float, seed: int, noise_px=0.5):
         X1 = R @ X0 + t
         p1 = GUIDED_INTRINSICS @ X1
         p1 = p1[:2] / p1[2]
-        if X1[2] > 0.5 and 0 <= p1[0] < WIDTH and 0 <= p1[1] < HEIGHT:
+        if X1[2] > 0.5 and 0 <= p1[0] < GUIDED_WIDTH and 0 <= p1[1] < GUIDED_HEIGHT:
             kpts0.append(x)
             kpts1.append(p1)
     kpts0 = np.array(kpts0).reshape(-1, 2) + rng.normal(0, noise_px, (n_in, 2))
