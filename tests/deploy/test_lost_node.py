@@ -22,7 +22,6 @@ second with the head's token, and are stopped by process group.
 
 from __future__ import annotations
 
-import ipaddress
 import json
 import os
 import secrets
@@ -39,6 +38,7 @@ import torch
 
 from tests.helpers.chaos import differing_steps, differing_weights
 from tests.helpers.configs import FAST
+from tests.helpers.processes import is_loopback, with_descendants
 
 pytestmark = [pytest.mark.slow, pytest.mark.ray]
 
@@ -188,13 +188,7 @@ class Cluster:
             nodes = [n.pid for n in (self.head, self.node) if n is not None]
             if str(self.temp) in cmd or group in nodes:
                 roots.append(p)
-        procs = {p.pid: p for p in roots}
-        for p in roots:
-            try:
-                procs.update({c.pid: c for c in p.children(recursive=True)})
-            except psutil.NoSuchProcess:
-                pass
-        return [p for p in procs.values() if _alive(p)]
+        return [p for p in with_descendants(roots) if _alive(p)]
 
     def kill_node(self) -> int:
         """SIGKILL every process of the second node: its group and the rest."""
@@ -264,9 +258,7 @@ def _loopback_only(procs: list[psutil.Process]) -> int:
             for addr in (c.laddr, c.raddr):
                 if not addr:
                     continue
-                ip = ipaddress.ip_address(addr.ip)
-                ip = getattr(ip, "ipv4_mapped", None) or ip
-                assert ip.is_loopback, (p, c)
+                assert is_loopback(addr.ip), (p, c)
                 checked += 1
     return checked
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ipaddress
 import time
 
 import numpy as np
@@ -12,6 +11,7 @@ import pytest
 from common.config import EstimatorConfig
 from rollout.actor import RolloutPool
 from rollout.worker import RolloutWorker
+from tests.helpers.processes import is_loopback, with_descendants
 from tests.helpers.scenes import make_scene, task_from
 
 
@@ -113,13 +113,7 @@ def _ray_processes(ray) -> list[psutil.Process]:
         for p in psutil.process_iter(["cmdline"])
         if session in " ".join(p.info["cmdline"] or [])
     ]
-    procs = {p.pid: p for p in roots}
-    for p in roots:
-        try:
-            procs.update({c.pid: c for c in p.children(recursive=True)})
-        except psutil.NoSuchProcess:
-            pass
-    return list(procs.values())
+    return with_descendants(roots)
 
 
 def test_ray_listens_on_loopback_only(ray_local):
@@ -138,10 +132,7 @@ def test_ray_listens_on_loopback_only(ray_local):
             listening += [c for c in conns if c.status == psutil.CONN_LISTEN]
         assert listening, "Ray listens nowhere? the check would prove nothing"
         for c in listening:
-            ip = ipaddress.ip_address(c.laddr.ip)
-            # An IPv6 socket on ::ffff:127.0.0.1 is the IPv4 loopback too.
-            ip = getattr(ip, "ipv4_mapped", None) or ip
-            assert ip.is_loopback, c
+            assert is_loopback(c.laddr.ip), c
         node_ips = {n["NodeManagerAddress"] for n in ray_local.nodes()}
         assert node_ips == {"127.0.0.1"}
     finally:
