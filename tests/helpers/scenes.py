@@ -23,6 +23,33 @@ def rotation(axis, degrees: float) -> np.ndarray:
     return cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(degrees))[0]
 
 
+def visible_points(
+    rng: np.random.Generator,
+    num: int,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    depth: tuple[float, float],
+    size: tuple[float, float],
+) -> tuple[np.ndarray, np.ndarray]:
+    """``num`` exact correspondences ``(num, 2)`` of both cameras: a uniform pixel of
+    image 0 at a uniform depth in ``depth``, kept when it lies in front of camera 1
+    and inside its ``size = (W, H)`` image (``x1 = R x0 + t``)."""
+    W, H = size
+    kpts0, kpts1 = [], []
+    while len(kpts0) < num:
+        x = rng.uniform([0, 0], [W, H])
+        X0 = np.linalg.solve(K0, [x[0], x[1], 1.0]) * rng.uniform(*depth)
+        X1 = R @ X0 + t
+        p1 = K1 @ X1
+        p1 = p1[:2] / p1[2]
+        if X1[2] > 0.5 and 0 <= p1[0] < W and 0 <= p1[1] < H:
+            kpts0.append(x)
+            kpts1.append(p1)
+    return np.array(kpts0).reshape(-1, 2), np.array(kpts1).reshape(-1, 2)
+
+
 def make_scene(
     num: int = 300,
     outlier_frac: float = 0.3,
@@ -46,17 +73,7 @@ def make_scene(
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
     F = np.linalg.inv(K1).T @ essential_from_pose(R, t) @ np.linalg.inv(K0)
-    kpts0, kpts1 = [], []
-    while len(kpts0) < num:
-        x = rng.uniform([0, 0], [WIDTH, HEIGHT])
-        X0 = np.linalg.solve(K0, [x[0], x[1], 1.0]) * rng.uniform(2.0, 6.0)
-        X1 = R @ X0 + t
-        p1 = K1 @ X1
-        p1 = p1[:2] / p1[2]
-        if X1[2] > 0.5 and 0 <= p1[0] < WIDTH and 0 <= p1[1] < HEIGHT:
-            kpts0.append(x)
-            kpts1.append(p1)
-    kpts0, kpts1 = np.array(kpts0), np.array(kpts1)
+    kpts0, kpts1 = visible_points(rng, num, K0, K1, R, t, (2.0, 6.0), (WIDTH, HEIGHT))
     kpts0 += rng.normal(0, noise_px, kpts0.shape)
     kpts1 += rng.normal(0, noise_px, kpts1.shape)
     n_out = int(round(outlier_frac * num))
@@ -84,20 +101,10 @@ def synthetic_matches(num: int, outlier_frac: float, seed: int, noise_px=0.5):
     t = rng.normal(0.0, 1.0, 3) * [1.0, 1.0, 0.3]
     t /= np.linalg.norm(t)
     n_in = num - int(round(outlier_frac * num))
-    kpts0, kpts1 = [], []
-    while len(kpts0) < n_in:
-        x = rng.uniform([0, 0], [GUIDED_WIDTH, GUIDED_HEIGHT])
-        X0 = np.linalg.solve(GUIDED_INTRINSICS, [x[0], x[1], 1.0]) * rng.uniform(
-            4.0, 12.0
-        )
-        X1 = R @ X0 + t
-        p1 = GUIDED_INTRINSICS @ X1
-        p1 = p1[:2] / p1[2]
-        if X1[2] > 0.5 and 0 <= p1[0] < GUIDED_WIDTH and 0 <= p1[1] < GUIDED_HEIGHT:
-            kpts0.append(x)
-            kpts1.append(p1)
-    kpts0 = np.array(kpts0).reshape(-1, 2) + rng.normal(0, noise_px, (n_in, 2))
-    kpts1 = np.array(kpts1).reshape(-1, 2) + rng.normal(0, noise_px, (n_in, 2))
+    K, size = GUIDED_INTRINSICS, (GUIDED_WIDTH, GUIDED_HEIGHT)
+    kpts0, kpts1 = visible_points(rng, n_in, K, K, R, t, (4.0, 12.0), size)
+    kpts0 = kpts0 + rng.normal(0, noise_px, (n_in, 2))
+    kpts1 = kpts1 + rng.normal(0, noise_px, (n_in, 2))
     out0 = rng.uniform([0, 0], [GUIDED_WIDTH, GUIDED_HEIGHT], (num - n_in, 2))
     out1 = rng.uniform([0, 0], [GUIDED_WIDTH, GUIDED_HEIGHT], (num - n_in, 2))
     perm = rng.permutation(num)
