@@ -23,6 +23,8 @@ class ConfigError(ValueError):
 
 #: ``sampling.baseline``: the REINFORCE baselines (learner.reinforce).
 BASELINES = ("mean", "loo")
+#: ``sampling.candidates``: where key points are drawn (learner.Learner._forward).
+CANDIDATES = ("image", "test")
 #: ``wandb.mode``.
 WANDB_MODES = ("online", "offline", "disabled", "auto")
 
@@ -90,6 +92,13 @@ class SamplingConfig:
     """Matches drawn per sample, as a fraction of the mutual-nearest-neighbour list."""
     baseline: str = "mean"
     """REINFORCE baseline: ``mean`` of the pair's runs (the paper's) or ``loo``."""
+    candidates: str = "image"
+    """Pixels key points are drawn from: ``image``, all of them (the paper's), or
+    ``test``, only those the test procedure can select (its threshold, NMS and
+    border, no top-k), the density renormalised over them. With ``image`` most of
+    the mass lies on pixels the test never keeps (XFeat at 640 px: the NMS'd top
+    2000 hold a quarter of it), so the reward can improve the draws without
+    changing what the test selects."""
 
 
 @dataclass(frozen=True)
@@ -351,6 +360,7 @@ def help_text() -> str:
 
 __all__ = [
     "BASELINES",
+    "CANDIDATES",
     "WANDB_MODES",
     "Config",
     "ConfigError",

@@ -8,7 +8,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from common.config import BASELINES, WANDB_MODES, Config, ConfigError
+from common.config import BASELINES, CANDIDATES, WANDB_MODES, Config, ConfigError
 from common.data import SOURCES
 from common.data.multi import split_entries
 from common.estimators import estimator_names
@@ -38,6 +38,7 @@ def config_problems(config: Config) -> list[str]:
         _choice("data.source", d.source, SOURCES),
         _choice("model.backbone", m.backbone, BACKBONES),
         _choice("sampling.baseline", s.baseline, BASELINES),
+        _choice("sampling.candidates", s.candidates, CANDIDATES),
         _choice("estimator.name", e.name, estimator_names()),
         _choice("wandb.mode", w.mode, WANDB_MODES),
     ]

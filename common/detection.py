@@ -50,6 +50,25 @@ def nms_mask(scores: torch.Tensor, radius: int = NMS_RADIUS) -> torch.Tensor:
     return scores == local_max
 
 
+def candidate_mask(
+    scores: torch.Tensor,
+    threshold: float | None,
+    nms_radius: int = NMS_RADIUS,
+    border: int = BORDER,
+) -> torch.Tensor:
+    """``(B, H, W)`` bool: the pixels of score maps ``(B, H, W)`` that the test
+    procedure can keep (threshold, NMS, border), before its top-k."""
+    H, W = scores.shape[-2:]
+    keep = nms_mask(scores, nms_radius)
+    if threshold is not None:
+        keep &= scores >= threshold
+    if border > 0:
+        inner = torch.zeros_like(keep)
+        inner[:, border : H - border, border : W - border] = True
+        keep &= inner
+    return keep
+
+
 def select_keypoints(
     scores: torch.Tensor,
     threshold: float | None,
@@ -65,14 +84,7 @@ def select_keypoints(
     """
     if scores.dim() != 2:
         raise ValueError(f"scores: expected (H, W), got {tuple(scores.shape)}")
-    H, W = scores.shape
-    keep = nms_mask(scores[None], nms_radius)[0]
-    if threshold is not None:
-        keep &= scores >= threshold
-    if border > 0:
-        inner = torch.zeros_like(keep)
-        inner[border : H - border, border : W - border] = True
-        keep &= inner
+    keep = candidate_mask(scores[None], threshold, nms_radius, border)[0]
     ys, xs = torch.nonzero(keep, as_tuple=True)  # raster order
     vals = scores[ys, xs]
     order = torch.sort(vals, descending=True, stable=True).indices

@@ -45,6 +45,7 @@ __all__ = [
     "register",
 ]
 
+
 def get_estimator(name: str) -> Estimator:
     """The estimator registered under ``name``; unknown names list the choices."""
     if name == "ngransac" and name not in REGISTRY:

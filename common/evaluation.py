@@ -181,8 +181,7 @@ def build_method(
         )
     if detection_name == "native" and features != "xfeat":
         raise ValueError(
-            f"detection 'native' is XFeat's own procedure; {features} has only "
-            "'paper'"
+            f"detection 'native' is XFeat's own procedure; {features} has only 'paper'"
         )
     if features == "rootsift":
         if weights is not None:

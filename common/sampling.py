@@ -18,16 +18,26 @@ from dataclasses import dataclass
 import torch
 
 
-def keypoint_log_density(logits: torch.Tensor) -> torch.Tensor:
+def keypoint_log_density(
+    logits: torch.Tensor, support: torch.Tensor | None = None
+) -> torch.Tensor:
     """Normalise per-pixel log-scores over the image: ``log P(x) = L(x) - lse(L)``.
 
     Args:
         logits: ``(B, H, W)`` per-pixel log-scores (``FeatureNet.keypoint_logits``).
+        support: optional ``(B, H, W)`` bool, the pixels that can be drawn; the
+            density is renormalised over them (``-inf`` elsewhere). An image with
+            an empty support keeps all its pixels, so its log-probabilities stay
+            finite.
 
     Returns:
         ``(B, H * W)`` log-probabilities of single pixels.
     """
     flat = logits.flatten(1)  # (B, H * W)
+    if support is not None:
+        keep = support.flatten(1)  # (B, H * W)
+        keep = keep | ~keep.any(dim=1, keepdim=True)
+        flat = flat.masked_fill(~keep, float("-inf"))
     return flat - torch.logsumexp(flat, dim=1, keepdim=True)
 
 
@@ -207,9 +217,7 @@ def sample_matches(
     batch = dist.shape[:-1]
     K = dist.shape[-1]
     if num_draws == 0 or K == 0:
-        return torch.zeros(
-            *batch, num_samples, 0, dtype=torch.long, device=dist.device
-        )
+        return torch.zeros(*batch, num_samples, 0, dtype=torch.long, device=dist.device)
     probs = match_log_density(dist.detach()).exp().reshape(-1, K)  # (prod(...), K)
     draws = torch.multinomial(
         probs, num_samples * num_draws, replacement=True, generator=generator

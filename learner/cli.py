@@ -31,8 +31,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     ),
     "viz": (
         "learner.eval.viz",
-        "pictures: matches, heat-map and match-probability changes between "
-        "checkpoints",
+        "pictures: matches, heat-map and match-probability changes between checkpoints",
         "output",
     ),
     "ngransac-init": (
@@ -55,8 +54,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     ),
     "eval-homography": (
         "learner.eval.homography",
-        "mean matching accuracy on HPatches-style or generated homography "
-        "sequences",
+        "mean matching accuracy on HPatches-style or generated homography sequences",
         "output",
     ),
     "eval-sfm": (
@@ -66,8 +64,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     ),
     "reconstruct": (
         "learner.reconstruct",
-        "a folder of images to a COLMAP model (pycolmap SfM) for --data "
-        "colmap:DATA",
+        "a folder of images to a COLMAP model (pycolmap SfM) for --data colmap:DATA",
         "output",
     ),
     "diagnose": (

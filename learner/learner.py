@@ -16,7 +16,7 @@ import torch
 
 from common import sampling
 from common.config import Config
-from common.detection import image_to_tensor
+from common.detection import candidate_mask, image_to_tensor
 from common.geometry import normalize_points
 from common.guided_ransac import hypothesis_pool_log_prob
 from common.models.base import FeatureNet
@@ -125,8 +125,11 @@ class Learner:
             return sample
         nM = self.config.sampling.match_samples
         logps, descs = [], []
-        for image, idx in zip((r.pair.image0, r.pair.image1), r.kpt_idx, strict=True):
-            log_density, desc_map = self._forward(image)
+        images = (r.pair.image0, r.pair.image1)
+        for image, idx, support in zip(images, r.kpt_idx, r.support, strict=True):
+            # The support the draws came from, not today's: the draws' probability
+            # is conditional on it, and a drawn pixel may have left today's.
+            log_density, desc_map, _ = self._forward(image, support)
             logps.append(sampling.keypoint_log_prob(log_density, idx[None])[0])
             descs.append(self._describe(desc_map, idx, image.shape[1]))
         logp_matches = []
@@ -149,13 +152,27 @@ class Learner:
             replay=None,
         )
 
-    def _forward(self, image: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-pixel key-point log-density ``(1, H * W)`` and descriptor map."""
+    def _forward(
+        self, image: np.ndarray, support: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Per-pixel key-point log-density ``(1, H * W)``, descriptor map and the
+        support ``(1, H, W)`` it is normalised over (None: the whole image).
+
+        With ``sampling.candidates=test`` and no ``support`` given, the support is
+        the test procedure's candidates under these weights. It is a step function
+        of the weights, held fixed: the gradient is that of the draws' probability
+        given the candidate set.
+        """
         t0 = self._clock()
         score, desc_map = self.model(image_to_tensor(image, self.device))
         self.timings["forward"] += self._clock() - t0
-        logits = self.model.keypoint_logits(score, image.shape[:2])  # (1, H, W)
-        return sampling.keypoint_log_density(logits), desc_map
+        size = image.shape[:2]
+        logits = self.model.keypoint_logits(score, size)  # (1, H, W)
+        if support is None and self.config.sampling.candidates == "test":
+            with torch.no_grad():
+                det = self.model.detection_scores(score, size)  # (1, H, W)
+                support = candidate_mask(det, self.model.test_threshold)
+        return sampling.keypoint_log_density(logits, support), desc_map, support
 
     def _describe(
         self, desc_map: torch.Tensor, idx: torch.Tensor, width: int
@@ -168,16 +185,16 @@ class Learner:
 
     def _describe_samples(
         self, image: np.ndarray, num_samples: int
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Draw key points of one image: flat indices ``(S, N)``, ``kpts (S, N, 2)``,
-        ``desc (S, N, D)`` and ``log P(X)`` ``(S,)``."""
-        log_density, desc_map = self._forward(image)
+        ``desc (S, N, D)``, ``log P(X)`` ``(S,)`` and the support drawn from."""
+        log_density, desc_map, support = self._forward(image)
         N = self.config.sampling.num_keypoints
         idx = sampling.sample_keypoints(log_density, num_samples, N, self.generator)
         logp = sampling.keypoint_log_prob(log_density, idx)[0]  # (S,)
         kpts = sampling.index_to_pixel(idx[0], image.shape[1])  # (S, N, 2)
         desc = self._describe(desc_map, idx[0], image.shape[1])
-        return idx[0], kpts, desc, logp
+        return idx[0], kpts, desc, logp, support
 
     def _clock(self) -> float:
         # CUDA runs asynchronously: synchronise so forward time is not charged to
@@ -191,9 +208,13 @@ class Learner:
     ) -> tuple[PairSample, list[RolloutTask]]:
         sc = self.config.sampling
         nX, nM = sc.keypoint_samples, sc.match_samples
-        idx0, kpts0, desc0, logp0 = self._describe_samples(pair.image0, nX)
-        idx1, kpts1, desc1, logp1 = self._describe_samples(pair.image1, nX)
-        replay = Replay(pair, [idx0, idx1], [], [], []) if keep_replay else None
+        idx0, kpts0, desc0, logp0, sup0 = self._describe_samples(pair.image0, nX)
+        idx1, kpts1, desc1, logp1, sup1 = self._describe_samples(pair.image1, nX)
+        replay = (
+            Replay(pair, [idx0, idx1], [], [], [], [sup0, sup1])
+            if keep_replay
+            else None
+        )
         logp_matches, num_mnn, num_drawn, log_weights, tasks = [], [], [], [], []
         for x in range(nX):
             mnn = sampling.mutual_nearest_neighbours(desc0[x], desc1[x], kpts1[x])

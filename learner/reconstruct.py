@@ -250,7 +250,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-
 def config_from_args(args: argparse.Namespace) -> ReconstructConfig:
     """The validated config of parsed ``rfp reconstruct`` arguments."""
     cfg = flags.from_namespace(ReconstructConfig, args)

@@ -41,3 +41,5 @@ class Replay:
     draws: list[torch.Tensor]  # per key-point sample: (n_M, k) into its MNN list
     # per key-point sample: NG-RANSAC's inputs m0 (K, 2), m1 (K, 2), ratio (K,)
     ngransac_inputs: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+    # per image: the support (1, H, W) the key points were drawn from (None: all)
+    support: list[torch.Tensor | None]

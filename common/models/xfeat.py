@@ -147,9 +147,7 @@ class XFeatModel(nn.Module):
         with torch.no_grad():
             return self.norm(image.mean(dim=1, keepdim=True))
 
-    def maps(
-        self, x: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def maps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Normalised grey ``(B, 1, 8h, 8w)`` to descriptors ``(B, 64, h, w)``,
         key-point logits ``(B, 65, h, w)`` and reliability logits ``(B, 1, h, w)``."""
         x1 = self.block1(x)

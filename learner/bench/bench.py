@@ -318,10 +318,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     flags.add_arguments(parser, BenchConfig)
 
 
-
 def config_from_args(args: argparse.Namespace) -> BenchConfig:
     return flags.from_namespace(BenchConfig, args)
-
 
 
 __all__ = [

@@ -284,7 +284,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-
 def config_from_args(args: argparse.Namespace) -> HomographyEvalConfig:
     """The validated config of parsed ``rfp eval-homography`` arguments."""
     cfg = flags.from_namespace(HomographyEvalConfig, args)

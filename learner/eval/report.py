@@ -93,7 +93,6 @@ def feature_flags(extra_help: str = "") -> dict[str, dict]:
     }
 
 
-
 def write_json(path: Path, results: dict) -> None:
     """results.json via a temporary file and a rename (never half written)."""
     write_text_atomic(path, json.dumps(results, indent=1, default=_json_default))

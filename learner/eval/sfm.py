@@ -325,7 +325,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-
 def config_from_args(args: argparse.Namespace) -> SfmEvalConfig:
     """The validated config of parsed ``rfp eval-sfm`` arguments."""
     cfg = flags.from_namespace(SfmEvalConfig, args)

@@ -124,7 +124,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-
 def config_from_args(args: argparse.Namespace) -> VizConfig:
     """The :class:`VizConfig` of parsed ``rfp viz`` arguments (validated)."""
     cfg = flags.from_namespace(VizConfig, args)

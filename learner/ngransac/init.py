@@ -60,6 +60,8 @@ from learner.ngransac.data import InitItem, Source, evaluate, item_metrics, pair
 
 CHECKPOINT = "checkpoints/last.pt"
 WEIGHTS_FILE = "weights/ngransac.net"
+
+
 def data_config(cfg: NGRansacInitConfig) -> DataConfig:
     if cfg.data == "synthetic":
         source, path = "synthetic", None

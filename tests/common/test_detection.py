@@ -10,6 +10,7 @@ import torch
 
 from common.data.io import read_image
 from common.detection import (
+    candidate_mask,
     detect,
     match_detections,
     nms_mask,
@@ -73,6 +74,25 @@ def test_select_keypoints_without_threshold_keeps_local_maxima():
     assert sorted(map(tuple, kpts.int().tolist())) == sorted(zip(xs, ys, strict=True))
     assert (vals[:-1] >= vals[1:]).all()  # strongest first
     assert len(vals) > 10 and (vals < 0).all()
+
+
+def test_candidate_mask_is_threshold_nms_and_border_by_loops():
+    """Training's ``sampling.candidates=test`` support, batched, against loops."""
+    rng = np.random.default_rng(3)
+    scores = rng.random((2, 21, 27)).astype(np.float32)
+    got = candidate_mask(torch.from_numpy(scores), threshold=0.3).numpy()
+    for b in range(2):
+        expected = _nms_loops(scores[b], 4) & (scores[b] >= 0.3)
+        expected[:4], expected[-4:], expected[:, :4], expected[:, -4:] = (False,) * 4
+        assert (got[b] == expected).all()
+        # The same set as the test procedure's key points before its top-k.
+        kpts, _ = select_keypoints(
+            torch.from_numpy(scores[b]), threshold=0.3, max_keypoints=None
+        )
+        ys, xs = np.nonzero(got[b])
+        assert sorted(map(tuple, kpts.int().tolist())) == sorted(
+            zip(xs, ys, strict=True)
+        )
 
 
 @pytest.fixture(scope="module")

@@ -36,6 +36,32 @@ def test_keypoint_sets_follow_log_prob_with_multiplicities():
     assert _chi2_pvalue(observed, probs.double()) > 1e-3
 
 
+def test_keypoint_draws_keep_to_the_support_renormalised():
+    """``sampling.candidates=test``: draws only from the support, with frequencies
+    exp(L) / sum of exp(L) over the support, worked out by hand."""
+    g = torch.Generator().manual_seed(2)
+    logits = torch.tensor([[[0.5, -1.0, 2.0], [0.0, 1.0, -0.5]]])  # (1, 2, 3)
+    support = torch.tensor([[[True, False, True], [False, True, False]]])
+    log_density = sampling.keypoint_log_density(logits, support)
+    inside = [0, 2, 4]
+    z = sum(math.exp(v) for v in (0.5, 2.0, 1.0))
+    for i, v in zip(inside, (0.5, 2.0, 1.0), strict=True):
+        assert log_density[0, i].exp().item() == pytest.approx(math.exp(v) / z)
+    assert torch.isneginf(log_density[0, [1, 3, 5]]).all()
+    idx = sampling.sample_keypoints(log_density, 60000, 1, g)  # (1, S, 1)
+    observed = torch.bincount(idx.flatten(), minlength=6).double()
+    assert observed[[1, 3, 5]].sum() == 0
+    assert _chi2_pvalue(observed[inside], log_density[0, inside].exp()) > 1e-3
+    # The gradient of a draw's log-probability ignores the pixels outside.
+    lg = logits.clone().requires_grad_(True)
+    ld = sampling.keypoint_log_density(lg, support)
+    sampling.keypoint_log_prob(ld, torch.tensor([[[2, 2, 4]]])).sum().backward()
+    assert (lg.grad[support.logical_not()] == 0).all()
+    # An empty support keeps every pixel (finite log-probabilities).
+    empty = sampling.keypoint_log_density(logits, torch.zeros_like(support))
+    torch.testing.assert_close(empty, sampling.keypoint_log_density(logits))
+
+
 def test_keypoint_log_prob_is_sum_over_draws():
     log_density = torch.log_softmax(torch.randn(1, 10), dim=1)
     idx = torch.tensor([[[3, 3, 7, 0]]])

@@ -8,11 +8,13 @@ import dataclasses as dc
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from common.config import Config, load_config, with_overrides
 from common.data import build_dataset
+from common.detection import detect
 from common.models.ngransac import load_ngransac
 from common.models.registry import build_backbone
 from learner import train
@@ -81,12 +83,28 @@ def test_rebuilt_sample_gives_the_graph_gradient_when_weights_are_unchanged(
         assert grads[True][k].abs().sum() > 0, k
 
 
-def test_rebuild_uses_the_weights_of_the_update_step():
-    cfg = _config()
+def _test_candidates(model, image: np.ndarray) -> torch.Tensor:
+    """Flat indices of the pixels the test procedure can keep (no top-k)."""
+    kpts = detect(model, image, max_keypoints=None).kpts.long()  # (K, 2)
+    return kpts[:, 1] * image.shape[1] + kpts[:, 0]
+
+
+@pytest.mark.parametrize("candidates", ["image", "test"])
+def test_rebuild_uses_the_weights_of_the_update_step(candidates):
+    """Rebuilt log-probabilities are the draws' under the new weights; with
+    ``sampling.candidates=test`` normalised over the candidates of the weights
+    that drew them (the draws' condition), not over today's."""
+    cfg = _config(f"sampling.candidates={candidates}")
     pair = build_dataset(cfg.data, "train")[0]
     learner = _learner(cfg, ngransac=False)
+    images = (pair.image0, pair.image1)
+    drawn_from = [_test_candidates(learner.model, im) for im in images]
     samples, _ = learner.sample([pair], [0], graph=False)
     stale = samples[0].logp_kpts.clone()
+    for idx, cands in zip(samples[0].replay.kpt_idx, drawn_from, strict=True):
+        assert len(cands) > 20
+        inside = torch.isin(idx, cands).all().item()
+        assert inside == (candidates == "test")
     with torch.no_grad():
         for p in learner.model.parameters():
             p.add_(0.05 * torch.randn_like(p))
@@ -94,14 +112,19 @@ def test_rebuild_uses_the_weights_of_the_update_step():
     assert rebuilt.replay is None and rebuilt.logp_kpts.requires_grad
     # By hand under the new weights: the sum of the drawn pixels' log-densities.
     expected = torch.zeros(len(stale))
-    for image, idx in zip(
-        (pair.image0, pair.image1), samples[0].replay.kpt_idx, strict=True
+    for image, idx, cands in zip(
+        images, samples[0].replay.kpt_idx, drawn_from, strict=True
     ):
         x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
         with torch.no_grad():
             score, _ = learner.model(x)
             logits = learner.model.keypoint_logits(score, image.shape[:2])
-        log_density = torch.log_softmax(logits.flatten(), dim=0)
+        flat = logits.flatten()
+        if candidates == "test":
+            # The support of the draws (``cands``), which the new weights moved.
+            assert not torch.equal(cands, _test_candidates(learner.model, image))
+            flat = torch.full_like(flat, float("-inf")).index_put((cands,), flat[cands])
+        log_density = torch.log_softmax(flat, dim=0)
         expected += log_density[idx].sum(dim=1)
     torch.testing.assert_close(rebuilt.logp_kpts.detach(), expected)
     assert not torch.allclose(expected, stale)
