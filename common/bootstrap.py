@@ -50,15 +50,20 @@ def bootstrap_distribution(
     seed: int = 0,
 ) -> np.ndarray:
     """``statistic(b[idx]) - statistic(a[idx])`` for ``resamples`` index vectors
-    ``idx`` drawn with replacement from the ``n`` pairs, ``(resamples,)``."""
+    ``idx`` drawn with replacement from the ``n`` pairs, ``(resamples,)``.
+
+    ``a`` and ``b`` are ``(n,)``, or ``(n, S)`` for ``S`` repeated measurements of
+    each pair (RANSAC under S seeds): a resampled pair carries all of its S
+    values, and the statistic reads them flattened."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if a.shape != b.shape or a.ndim != 1 or len(a) == 0:
+    if a.shape != b.shape or a.ndim not in (1, 2) or len(a) == 0:
         raise ValueError(
-            f"paired samples of one length needed, got {a.shape} and {b.shape}"
+            f"paired samples of one shape (n,) or (n, S) needed, got {a.shape} "
+            f"and {b.shape}"
         )
 
-    def diff(ab: np.ndarray) -> float:  # ab (n, 2): one row per pair
-        return statistic(ab[:, 1]) - statistic(ab[:, 0])
+    def diff(ab: np.ndarray) -> float:  # ab (n, 2) or (n, 2, S): one row per pair
+        return statistic(ab[:, 1].reshape(-1)) - statistic(ab[:, 0].reshape(-1))
 
     return bootstrap_statistic(np.stack([a, b], axis=1), diff, resamples, seed)
 
@@ -75,7 +80,8 @@ def paired_bootstrap(
     ``b - a`` and its percentile interval at ``level``."""
     dist = bootstrap_distribution(a, b, statistic, resamples, seed)
     lo, hi = percentile_interval(dist, level)
-    sa, sb = statistic(np.asarray(a, np.float64)), statistic(np.asarray(b, np.float64))
+    sa = statistic(np.asarray(a, np.float64).reshape(-1))
+    sb = statistic(np.asarray(b, np.float64).reshape(-1))
     return {
         "a": float(sa),
         "b": float(sb),
@@ -94,8 +100,12 @@ def auc_differences(
 ) -> dict[str, dict[str, float]]:
     """Paired bootstrap of the AUC difference ``b - a`` per form and threshold:
     keys ``auc@10`` (exact) and ``auc_yi@10`` (the paper's binned form), ...
-    Failures are 180 degrees (:func:`common.metrics.clean_errors`)."""
-    a, b = clean_errors(errors_a), clean_errors(errors_b)
+    Errors ``(n,)``, or ``(n, S)`` for S seeds per pair (see
+    :func:`bootstrap_distribution`). Failures are 180 degrees
+    (:func:`common.metrics.clean_errors`)."""
+    shape_a, shape_b = np.shape(errors_a), np.shape(errors_b)
+    a = clean_errors(np.ravel(errors_a)).reshape(shape_a)
+    b = clean_errors(np.ravel(errors_b)).reshape(shape_b)
     out = {}
     for T in thresholds:
         for name, fn in (("auc", auc_exact), ("auc_yi", auc_yi)):

@@ -4,7 +4,11 @@ on the same pairs, with a paired bootstrap interval over pairs.
 ``--a LABEL`` and ``--b LABEL`` name methods of one ``results.json`` (evaluated
 side by side, so each pair had the same estimator seed for both), or
 ``--a FILE:LABEL`` / ``--b FILE:LABEL`` of two files (then the seeds may differ:
-that is how RANSAC's own noise is measured, one network under two seeds). Per
+that is how RANSAC's own noise is measured, one network under two seeds).
+``--results`` given several times: repeated evaluations of the same pairs under
+different ``--seed``s; each resampled pair carries its errors from every file,
+so RANSAC's randomness, a large part of the interval on a few hundred pairs,
+averages out over the seeds while the interval stays one over pairs. Per
 scene, and pooled over every pair (``all``), for the exact and the binned (Yi)
 AUC at 5/10/20 degrees: ``b - a`` and its 95 % percentile interval. Also the
 behaviour statistics of both (key points per image, matches, inlier ratios).
@@ -17,6 +21,8 @@ import argparse
 import json
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from common import flags
 from common.bootstrap import auc_differences
@@ -32,8 +38,9 @@ class CompareConfig:
     """Reference method: LABEL (of --results) or FILE:LABEL."""
     b: str = ""
     """Compared method: LABEL (of --results) or FILE:LABEL."""
-    results: str | None = None
-    """results.json holding both methods (or give FILE:LABEL)."""
+    results: tuple[str, ...] = ()
+    """results.json holding both methods (or give FILE:LABEL); repeat the flag for
+    evaluations of the same pairs under different seeds (pooled per pair)."""
     resamples: int = 10_000
     """Bootstrap resamples."""
     seed: int = 0
@@ -59,41 +66,56 @@ def load_method(spec: str, default_file: str | None) -> tuple[str, dict]:
     return label, methods[label]["pairs"]
 
 
-def _errors(records: list[dict]) -> list[float]:
-    return [r["error"] for r in records]
+Runs = dict[str, list[dict]]
+
+
+def _errors(runs: list[list[dict]]) -> np.ndarray:
+    """Errors ``(n, S)`` of n pairs under S seeds."""
+    return np.array([[r["error"] for r in records] for records in runs]).T
 
 
 def compare(
-    a: dict[str, list[dict]],
-    b: dict[str, list[dict]],
+    a: Runs | list[Runs],
+    b: Runs | list[Runs],
     resamples: int = 10_000,
     seed: int = 0,
 ) -> dict:
     """Per scene and ``all``: AUC differences ``b - a`` with intervals and both
-    methods' statistics. The pairs must be the same, in the same order."""
-    if list(a) != list(b):
-        raise ValueError(f"different scenes: {list(a)} and {list(b)}")
+    methods' statistics. The pairs must be the same, in the same order. A list
+    holds evaluations under several seeds; the AUC and the statistics are then
+    those of all the seeds' estimates together."""
+    a_runs, b_runs = (x if isinstance(x, list) else [x] for x in (a, b))
+    runs = a_runs + b_runs
+    for run in runs[1:]:
+        if list(run) != list(runs[0]):
+            raise ValueError(f"different scenes: {list(runs[0])} and {list(run)}")
     out = {}
-    groups = {s: (a[s], b[s]) for s in a}
-    groups["all"] = ([r for s in a for r in a[s]], [r for s in b for r in b[s]])
-    for name, (ra, rb) in groups.items():
-        if [r.get("name") for r in ra] != [r.get("name") for r in rb]:
+    scenes = list(runs[0])
+    for name in [*scenes, "all"]:
+        names = [name] if name != "all" else scenes
+        recs = [[r for s in names for r in run[s]] for run in runs]  # per run
+        pairs = [r.get("name") for r in recs[0]]
+        if any([r.get("name") for r in rec] != pairs for rec in recs[1:]):
             raise ValueError(f"{name}: the two methods saw different pairs")
+        ra, rb = recs[: len(a_runs)], recs[len(a_runs) :]
         out[name] = {
-            "pairs": len(ra),
+            "pairs": len(pairs),
+            "seeds": [len(ra), len(rb)],
             "auc": auc_differences(
                 _errors(ra), _errors(rb), resamples=resamples, seed=seed
             ),
-            "stats_a": scene_summary(ra)["stats"],
-            "stats_b": scene_summary(rb)["stats"],
+            "stats_a": scene_summary([r for rec in ra for r in rec])["stats"],
+            "stats_b": scene_summary([r for rec in rb for r in rec])["stats"],
         }
     return out
 
 
 def markdown(result: dict, label_a: str, label_b: str) -> str:
+    seeds = next(iter(result.values()))["seeds"][0]
+    pooled = f", each pair under {seeds} seeds" if seeds > 1 else ""
     lines = [
         f"b = {label_b}, a = {label_a}; differences b - a with 95 % paired "
-        "bootstrap intervals over pairs",
+        f"bootstrap intervals over pairs{pooled}",
         "",
         "| scene | pairs | metric | a | b | b - a | interval |",
         "|---|---|---|---|---|---|---|",
@@ -123,8 +145,14 @@ def main(cfg: CompareConfig) -> Path:
     """Run ``rfp compare``; returns the JSON path (the table beside it)."""
     if not cfg.a or not cfg.b:
         raise ValueError("a and b: both methods are needed (LABEL or FILE:LABEL)")
-    label_a, a = load_method(cfg.a, cfg.results)
-    label_b, b = load_method(cfg.b, cfg.results)
+    files = list(cfg.results) or [None]
+    if len(files) > 1 and ".json:" in cfg.a + cfg.b:
+        raise ValueError(
+            "results: several files (seeds) compare methods by LABEL only, "
+            f"not FILE:LABEL (got --a {cfg.a}, --b {cfg.b})"
+        )
+    a = [load_method(cfg.a, f)[1] for f in files]
+    b = [load_method(cfg.b, f)[1] for f in files]
     result = compare(a, b, cfg.resamples, cfg.seed)
     out = Path(cfg.output)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -140,6 +168,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     flags.add_arguments(
         parser,
         CompareConfig,
+        repeat=("results",),
         custom={
             "a": {"required": True, "metavar": "[FILE:]LABEL"},
             "b": {"required": True, "metavar": "[FILE:]LABEL"},

@@ -76,3 +76,36 @@ def test_one_sample_bootstrap_of_the_median_matches_enumerated_resamples():
     assert hi == pytest.approx(np.quantile(exact, 0.75), abs=0.3)
     with pytest.raises(ValueError, match="non-empty"):
         bootstrap_statistic([], np.median)
+
+
+def test_repeated_measurements_resample_with_their_pair():
+    """(n, S): a pair's S values stay together. Two pairs, two seeds each: the
+    mean of a resample's four differences takes 0, 0.5 or 1 as for two values
+    with probabilities 1/4, 1/2, 1/4 (the pairs, not the eight values, are
+    drawn; drawn value by value it would take five values)."""
+    a = np.zeros((2, 2))
+    b = np.array([[0.0, 0.0], [1.0, 1.0]])
+    dist = bootstrap_distribution(a, b, np.mean, resamples=40_000, seed=1)
+    assert set(np.round(dist, 6)) == {0.0, 0.5, 1.0}
+    for value, p in ((0.0, 0.25), (0.5, 0.5), (1.0, 0.25)):
+        freq = np.mean(np.isclose(dist, value))
+        assert abs(freq - p) < 4 * np.sqrt(p * (1 - p) / len(dist))
+    # The point estimate pools the seeds; seeds of one value equal one seed.
+    e_a = np.array([[1.0, 3.0], [12.0, 8.0], [180.0, 20.0]])
+    e_b = np.array([[0.5, 0.7], [6.0, 9.0], [15.0, np.nan]])  # NaN: a failure
+    out = auc_differences(e_a, e_b, resamples=200)
+    pooled_b = [0.5, 0.7, 6.0, 9.0, 15.0, 180.0]
+    want = auc_exact(pooled_b, (10,))["10"] - auc_exact(e_a.ravel(), (10,))["10"]
+    assert out["auc@10"]["diff"] == pytest.approx(want)
+    # With the mean (unlike the AUC, whose curve interpolates between sorted
+    # errors) S copies of one seed give exactly the one-seed interval.
+    x, y = e_a[:, 0], e_b[:, 0] / 2
+    single = paired_bootstrap(x, y, np.mean, resamples=300, seed=4)
+    copies = paired_bootstrap(
+        np.repeat(x[:, None], 3, axis=1),
+        np.repeat(y[:, None], 3, axis=1),
+        np.mean,
+        resamples=300,
+        seed=4,
+    )
+    assert copies == pytest.approx(single)

@@ -11,6 +11,7 @@ from learner.dashboard import read_wandb_file
 
 __all__ = ["read_wandb_file", "wandb_history"]
 
+
 def wandb_history(path: str | Path) -> tuple[str, dict, list[dict]]:
     """``(run id, config, history rows)`` of a ``.wandb`` file; a row maps each
     logged key to its value (media as wandb's JSON description, with ``_type``)."""

@@ -38,6 +38,54 @@ def test_compare_per_scene_and_pooled(tmp_path):
     assert out["s1"]["stats_a"]["keypoints"] == 11
 
 
+def test_seeds_pool_per_pair(tmp_path, capsys):
+    """Two evaluations of the same pairs under two seeds: the AUCs are those of
+    all four estimates of each method, the statistics their means, and the
+    files come in through --results given twice."""
+    from learner.cli import main
+
+    names = ["p", "q"]
+    runs_a = [{"s1": _records(e, names)} for e in ([1.0, 30.0], [3.0, 180.0])]
+    runs_b = [{"s1": _records(e, names)} for e in ([0.5, 8.0], [2.0, 12.0])]
+    runs_b[1]["s1"][0]["keypoints0"] = 30  # (30 + 12 + 3 * (10 + 12)) / 8
+    out = compare(runs_a, runs_b, resamples=300)
+    want = (
+        auc_exact([0.5, 8.0, 2.0, 12.0], (10,))["10"]
+        - auc_exact([1.0, 30.0, 3.0, 180.0], (10,))["10"]
+    )
+    assert out["all"]["auc"]["auc@10"]["diff"] == pytest.approx(want)
+    assert out["all"]["pairs"] == 2 and out["all"]["seeds"] == [2, 2]
+    assert out["s1"]["stats_b"]["keypoints"] == pytest.approx(13.5)
+    files = []
+    for seed, (ra, rb) in enumerate(zip(runs_a, runs_b, strict=True)):
+        methods = {"x": {"pairs": ra}, "y": {"pairs": rb}}
+        files += ["--results", str(tmp_path / f"r{seed}.json")]
+        (tmp_path / f"r{seed}.json").write_text(json.dumps({"methods": methods}))
+    saved = main(
+        [
+            "compare",
+            *files,
+            "--a",
+            "x",
+            "--b",
+            "y",
+            "--resamples",
+            "50",
+            "--output",
+            str(tmp_path / "c.json"),
+        ]
+    )
+    scenes = json.loads(saved.read_text())["scenes"]
+    assert scenes["all"]["auc"]["auc@10"]["diff"] == pytest.approx(want)
+    assert "under 2 seeds" in saved.with_suffix(".md").read_text()
+    with pytest.raises(SystemExit):
+        main(["compare", *files, "--a", f"{tmp_path / 'r0.json'}:x", "--b", "y"])
+    assert "LABEL only" in capsys.readouterr().err
+    swapped = [{"s1": _records([1.0, 30.0], ["q", "p"])}]
+    with pytest.raises(ValueError, match="different pairs"):
+        compare(runs_a, swapped + runs_b[1:], resamples=10)
+
+
 def test_different_pairs_are_refused():
     a = {"s": _records([1.0], ["p"])}
     b = {"s": _records([1.0], ["x"])}
