@@ -72,6 +72,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "gradient SNR per parameter group; training vs test key-point distribution",
         "output",
     ),
+    "calibrate": (
+        "learner.calibrate",
+        "restore a fine-tuned XFeat's reliability level (the test threshold's count)",
+        "output",
+    ),
     "compare": (
         "learner.eval.compare",
         "paired bootstrap of the AUC difference of two evaluated methods",
