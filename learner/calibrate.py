@@ -8,12 +8,19 @@ x reliability). Issue 15's runs of the reliability head lowered the level while
 they sharpened the ranking: 1300-1900 instead of 2000 key points per image passed
 the threshold, a loss of correspondences that the reward never asked for.
 
-This stage puts the level back, leaving the ranking alone: it finds the shift
-``c`` of the reliability head's last bias for which the network passes as many
+This stage puts the level back: it finds the least shift ``c >= 0`` of the
+reliability head's last bias for which the network passes as many
 test-procedure candidates (threshold, NMS, border; no top-k) per image, averaged
 over training images, as the reference network (the pretrained one) passes, and
-writes the weights with that bias. Choose the images from the training scenes:
-the shift is part of the training recipe, not fitted to held-out data.
+writes the weights with that bias. All candidates are counted, not the 2000
+kept: textured training images keep 2000 even when the level has dropped enough
+to cost a held-out scene a third of its key points (issue 15's run B: 1979 of
+2000 kept on training images, 1289 on the held-out ones; 2246 instead of 2902
+candidates). Only upward shifts: the count moves so little with the shift where
+the reliability saturates that lowering a count 2 % above the reference took -5.5
+(a re-ranking), and extra candidates are cut by the top-k anyway. Choose the
+images from the training scenes: the shift is part of the training recipe, not
+fitted to held-out data.
 """
 
 from __future__ import annotations
@@ -63,8 +70,8 @@ class CalibrateConfig:
 
 
 def candidate_count(model: XFeat, score: torch.Tensor, size, shift: float) -> int:
-    """Test-procedure candidates of one image whose network output is ``score``
-    ``(1, 66, h, w)``, with the reliability logit shifted by ``shift``."""
+    """Test-procedure candidates (no top-k) of one image whose network output is
+    ``score`` ``(1, 66, h, w)``, with the reliability logit shifted by ``shift``."""
     shifted = score.clone()
     shifted[:, RELIABILITY] += shift
     det = model.detection_scores(shifted, size)  # (1, H, W)
@@ -75,18 +82,17 @@ def mean_count(model: XFeat, outputs: list, shift: float = 0.0) -> float:
     return float(np.mean([candidate_count(model, s, hw, shift) for s, hw in outputs]))
 
 
-def level_shift(
-    model: XFeat, outputs: list, target: float, lo: float = -8.0, hi: float = 8.0
-) -> float:
-    """The shift whose mean candidate count is ``target`` (bisection: the count
-    grows with the shift). ``outputs``: ``(score, (H, W))`` per image."""
-    if (
-        mean_count(model, outputs, lo) > target
-        or mean_count(model, outputs, hi) < target
-    ):
+def level_shift(model: XFeat, outputs: list, target: float, hi: float = 8.0) -> float:
+    """The least shift in ``[0, hi]`` whose mean candidate count reaches ``target``
+    (bisection: the count grows with the shift); 0 when it does already.
+    ``outputs``: ``(score, (H, W))`` per image."""
+    lo = 0.0
+    if mean_count(model, outputs, lo) >= target:
+        return 0.0
+    if mean_count(model, outputs, hi) < target:
         raise ValueError(
-            f"calibrate: the target count {target:.0f} is outside what shifts in "
-            f"[{lo}, {hi}] reach"
+            f"calibrate: the target count {target:.0f} is beyond what shifts up to "
+            f"{hi} reach"
         )
     for _ in range(30):
         mid = (lo + hi) / 2
@@ -158,8 +164,9 @@ def main(cfg: CalibrateConfig) -> Path:
     }
     out.with_suffix(".json").write_text(json.dumps(report, indent=1))
     print(
-        f"reliability logit shift {shift:+.3f}: candidates per image {before:.0f} -> "
-        f"{after:.0f} (reference {target:.0f}, {len(images)} images); wrote {out}"
+        f"reliability logit shift {shift:+.3f}: candidates per image "
+        f"{before:.1f} -> {after:.1f} (reference {target:.1f}, {len(images)} "
+        f"images); wrote {out}"
     )
     return out
 
