@@ -35,9 +35,8 @@ import torch
 from tqdm import tqdm
 
 from common import flags
-from common.data import open_folder
 from common.detection import candidate_mask, image_to_tensor
-from common.eval_spec import parse_data
+from common.eval_spec import EvalConfig, open_dataset, parse_data
 from common.models.xfeat import (
     RELIABILITY,
     XFeat,
@@ -106,12 +105,9 @@ def level_shift(model: XFeat, outputs: list, target: float, hi: float = 8.0) -> 
 def read_images(cfg: CalibrateConfig) -> list[np.ndarray]:
     """Both images of ``cfg.images / 2`` pairs evenly spread over every folder's
     pairs (all pairs when there are fewer)."""
-    datasets = []
-    for text in cfg.data:
-        spec = parse_data(text)
-        if not Path(spec.path).is_dir():
-            raise FileNotFoundError(f"data: folder not found: {spec.path}")
-        datasets.append(open_folder(spec.path, spec.format, 0.05, cfg.max_image_dim))
+    # rfp eval's reader: the same folder check, layout detection and resizing.
+    options = EvalConfig(max_image_dim=cfg.max_image_dim)
+    datasets = [open_dataset(parse_data(text), options) for text in cfg.data]
     index = [(d, i) for d, ds in enumerate(datasets) for i in range(len(ds))]
     if not index:
         raise ValueError("data: no pairs in " + ", ".join(cfg.data))
