@@ -185,9 +185,12 @@ class Learner:
 
     def _describe_samples(
         self, image: np.ndarray, num_samples: int
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    ) -> tuple[
+        torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None
+    ]:
         """Draw key points of one image: flat indices ``(S, N)``, ``kpts (S, N, 2)``,
-        ``desc (S, N, D)``, ``log P(X)`` ``(S,)`` and the support drawn from."""
+        ``desc (S, N, D)``, ``log P(X)`` ``(S,)`` and the support drawn from
+        (None: the whole image)."""
         log_density, desc_map, support = self._forward(image)
         N = self.config.sampling.num_keypoints
         idx = sampling.sample_keypoints(log_density, num_samples, N, self.generator)
