@@ -135,25 +135,33 @@ def _distribution(model: TiltedDISK, image: np.ndarray) -> tuple[float, float]:
     return float(-(p * log_p).sum()), float((p * score[:, 1].flatten(1)).sum())
 
 
-def evaluate(
-    model: TiltedDISK, config: Config, pairs: list[Pair], seed: int
-) -> Evaluation:
+def fixed_runs(
+    model: FeatureNet, config: Config, pairs: list[Pair], seed: int
+) -> list[RolloutResult]:
     """Sample every pair with a fresh generator seeded with ``seed`` (the learner's
     own sampler and task seeds, no gradient) and run the black box: the same random
     numbers for every model evaluated."""
     cfg = with_overrides(config, train=dict(seed=seed, train_features=False))
     blackbox = make_pool(cfg)
+    results: list[RolloutResult] = []
     try:
         sampler = Learner(cfg, model, "cpu")
-        results: list[RolloutResult] = []
-        stats = []
         for index, pair in enumerate(pairs):
             with torch.no_grad():
                 _, tasks = sampler.sample([pair], [index])
             results.extend(blackbox.run(tasks))
-            stats += [_distribution(model, im) for im in (pair.image0, pair.image1)]
     finally:
         blackbox.close()
+    return results
+
+
+def evaluate(
+    model: TiltedDISK, config: Config, pairs: list[Pair], seed: int
+) -> Evaluation:
+    """:func:`fixed_runs` of every pair, and the key-point distribution of every
+    image."""
+    results = fixed_runs(model, config, pairs, seed)
+    stats = [_distribution(model, im) for p in pairs for im in (p.image0, p.image1)]
     entropy, mass = np.mean(stats, axis=0)
     return Evaluation(
         loss=float(np.mean([r.loss for r in results])),
@@ -170,6 +178,7 @@ def train(
     dataset,
     steps: int,
     permute_losses: bool = False,
+    learning_rates: dict[str, float] | None = None,
 ) -> list[float]:
     """``steps`` REINFORCE steps in-process, as ``learner/train.py`` makes them
     (its pair stream, the learner, the configured black box). Returns the mean
@@ -179,8 +188,19 @@ def train(
     runs before the update, so the step has the same kind of draws, the same
     optimiser and the same loss values, but no information about which sample
     earned which.
+
+    ``learning_rates`` gives parameters (by name) their own Adam learning rate;
+    the others keep ``train.lr_features``.
     """
     learner = Learner(config, model, "cpu")
+    if learning_rates:
+        groups: dict[float, list[nn.Parameter]] = {}
+        for name, p in model.named_parameters():
+            rate = learning_rates.get(name, config.train.lr_features)
+            groups.setdefault(rate, []).append(p)
+        learner.opt_features = torch.optim.Adam(
+            [{"params": ps, "lr": rate} for rate, ps in groups.items()]
+        )
     stream = PairStream(dataset, config.train.seed)
     blackbox = make_pool(config)
     rng = np.random.default_rng(config.train.seed)
