@@ -77,7 +77,13 @@ def test_driver_killed_inside_a_step_resumes_bit_identically(tmp_path):
         assert p.poll() is None, p.stderr.read()
         assert time.time() < deadline
         time.sleep(0.01)
-    time.sleep(delay)
+    # The delay comes from the straight run's step time; on a machine whose load
+    # changes between the runs it may span several steps of this one, so step 5
+    # being logged ends it early (the kill is then inside step 6, still before
+    # step 6's checkpoint).
+    end = time.perf_counter() + delay
+    while time.perf_counter() < end and len(_steps(killed)) < 5:
+        time.sleep(0.01)
     assert p.poll() is None, "the run ended before the kill"
     os.kill(p.pid, signal.SIGKILL)
     p.wait(timeout=60)
