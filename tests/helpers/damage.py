@@ -276,3 +276,23 @@ def run_arm(
         torch.equal(v, disk_state[k]) for k, v in disk.state_dict().items()
     )
     return out
+
+
+def run_both_arms(run_arm, *args, parameter: str) -> dict:
+    """``run_arm(*args, control=...)`` for the trained arm and the shuffled-loss
+    control in two processes; the trained arm's results with the control's
+    measurements and ``parameter`` values merged in, and the control's own under
+    ``"control"``."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawn: a fresh interpreter, not a fork of a process that holds Ray's threads.
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(2, mp_context=context) as pool:
+        trained = pool.submit(run_arm, *args, control=False)
+        control = pool.submit(run_arm, *args, control=True)
+        out, ctrl = trained.result(), control.result()
+    out["eval"].update(ctrl["eval"])
+    out[parameter].update(ctrl[parameter])
+    out["control"] = ctrl
+    return out

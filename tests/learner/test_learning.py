@@ -24,13 +24,10 @@ Run with ``pytest -s`` to see the numbers.
 
 from __future__ import annotations
 
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
-
 import pytest
 
 from tests.conftest import DISK_WEIGHTS
-from tests.helpers.damage import run_arm
+from tests.helpers.damage import run_arm, run_both_arms
 
 pytestmark = pytest.mark.slow
 
@@ -71,15 +68,8 @@ EVAL_SAMPLING = dict(keypoint_samples=16, match_samples=4)
 @pytest.fixture(scope="module")
 def experiment() -> dict:
     args = (OVERRIDES, EVAL_SAMPLING, BETA_DAMAGED, STEPS, EVAL_SEED)
-    # spawn: a fresh interpreter, not a fork of a process that holds Ray's threads.
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(2, mp_context=context) as pool:
-        trained = pool.submit(run_arm, *args, control=False)
-        control = pool.submit(run_arm, *args, control=True)
-        out, ctrl = trained.result(), control.result()
-    out["eval"].update(ctrl["eval"])
-    out["beta"].update(ctrl["beta"])
-    out["control"] = ctrl
+    out = run_both_arms(run_arm, *args, parameter="beta")
+    ctrl = out["control"]
     lines = ["", "learning experiment (mean task loss over fixed samples):"]
     for (name, split), ev in out["eval"].items():
         lines.append(

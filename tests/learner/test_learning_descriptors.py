@@ -25,11 +25,9 @@ Run with ``pytest -s`` to see the numbers.
 
 from __future__ import annotations
 
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
-
 import pytest
 
+from tests.helpers.damage import run_both_arms
 from tests.helpers.descriptor_damage import run_arm
 
 pytestmark = pytest.mark.slow
@@ -72,15 +70,7 @@ UNUSED_GROUPS = {"fine_matcher"}
 @pytest.fixture(scope="module")
 def experiment() -> dict:
     args = (OVERRIDES, EVAL_SAMPLING, GAMMA_DAMAGED, STEPS, EVAL_SEED, LR_GAMMA)
-    # spawn: a fresh interpreter, not a fork of a process that holds Ray's threads.
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(2, mp_context=context) as pool:
-        trained = pool.submit(run_arm, *args, control=False)
-        control = pool.submit(run_arm, *args, control=True)
-        out, ctrl = trained.result(), control.result()
-    out["eval"].update(ctrl["eval"])
-    out["gamma"].update(ctrl["gamma"])
-    out["control"] = ctrl
+    out = run_both_arms(run_arm, *args, parameter="gamma")
     lines = ["", "descriptor learning experiment (mean task loss, fixed samples):"]
     for (name, split), ev in out["eval"].items():
         lines.append(
