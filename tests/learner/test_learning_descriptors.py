@@ -6,7 +6,7 @@ path (tests/helpers/descriptor_damage.py): pretrained XFeat's dense descriptors 
 blended with a fixed random field per image, ``gamma = GAMMA_DAMAGED``, which only
 the match term can undo; every one of XFeat's 1.55 M parameters trains beside
 ``gamma`` (Adam, XFeat at ``train.lr_features``). The experiment, once for the
-module (two arms in two processes, about two minutes on two cores):
+module (two arms in two processes, under a minute on two cores):
 
 - synthetic 128x160 scenes: 8 training pairs, 8 held-out pairs from the disjoint
   validation seeds; PoseLib's RANSAC as the black box;
