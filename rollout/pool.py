@@ -75,7 +75,7 @@ class Runtime:
     else Ray actors (a local instance on 127.0.0.1, or the cluster attached to).
 
     A cluster that cannot hold the actors is an error here, before any actor
-    starts (``rollout.actor.check_resources``), not a run that waits forever.
+    starts (``rollout.ray_session.check_resources``), not a run that waits forever.
     """
 
     def __init__(self, config: Config, blackbox: BlackBox | None = None) -> None:
@@ -93,7 +93,7 @@ class Runtime:
     def _start(self, config: Config, blackbox: BlackBox | None) -> None:
         tc = config.train
         if tc.workers > 0:
-            from rollout.actor import check_resources, start_ray
+            from rollout.ray_session import check_resources, start_ray
 
             cores = os.cpu_count() or 1
             if not _attached(tc):
@@ -133,7 +133,7 @@ class Runtime:
             self.blackbox = None
         torch.set_num_threads(self.torch_threads)
         if self.started_ray:
-            from rollout.actor import stop_ray
+            from rollout.ray_session import stop_ray
 
             stop_ray()
             self.started_ray = False

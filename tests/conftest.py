@@ -40,7 +40,7 @@ def ray_local():
     end of the session."""
     import ray
 
-    from rollout.actor import start_ray, stop_ray
+    from rollout.ray_session import start_ray, stop_ray
 
     started = start_ray("local", num_cpus=3)
     yield ray

@@ -1,8 +1,8 @@
 """The layering rule, enforced from the code: ``common`` <- ``rollout`` <-
-``learner`` with no cycle, ``import ray`` only in ``rollout/actor.py``, wandb only
-in the driver's dashboard, no module importing the CLI (an AST scan of every
-import, :mod:`tests.helpers.imports`); and the core importing with Ray and wandb
-blocked."""
+``learner`` with no cycle, ``import ray`` only in ``rollout/actor.py`` and
+``rollout/ray_session.py``, wandb only in the driver's dashboard, no module
+importing the CLI (an AST scan of every import, :mod:`tests.helpers.imports`); and
+the core importing with Ray and wandb blocked."""
 
 from __future__ import annotations
 
@@ -76,7 +76,7 @@ def test_model_files_import_torch_only():
 PACKAGES = ("common", "rollout", "learner", "deploy")
 RULE = dict(
     # Ray at the edge: its actors and session; everything else goes through them.
-    ray_allowed=frozenset({"rollout.actor"}),
+    ray_allowed=frozenset({"rollout.actor", "rollout.ray_session"}),
     # wandb in the driver only.
     wandb_allowed=frozenset({"learner.dashboard"}),
     cli="learner.cli",
@@ -142,7 +142,8 @@ def test_scanner_finds_every_kind_of_violation(tmp_path):
         "cycle: learner.cli <-> learner.step <-> rollout.worker",
         "only ['learner.__main__'] may import the CLI: learner.step:1 imports "
         "learner.cli",
-        "ray outside ['rollout.actor']: rollout.worker:4 imports ray",
+        "ray outside ['rollout.actor', 'rollout.ray_session']: rollout.worker:4 "
+        "imports ray",
         "rollout must not import learner: rollout.worker:3 imports learner.step",
         "wandb outside ['learner.dashboard']: learner.step:2 imports wandb",
     ]

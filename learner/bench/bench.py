@@ -22,8 +22,8 @@ repetitions, and the headline gives the median of the per-repetition ratios with
 a bootstrap interval, the load average and a flag where the interval is wider than
 ±10 %. The tables' times are absolute.
 
-Ray lives here and in ``rollout/actor.py`` only; the Ray-free parts are in
-``learner.bench.parts`` and ``learner.bench.reference``.
+Ray lives here and in ``rollout/actor.py`` and ``rollout/ray_session.py`` only;
+the Ray-free parts are in ``learner.bench.parts`` and ``learner.bench.reference``.
 """
 
 from __future__ import annotations
@@ -52,7 +52,8 @@ from learner.bench.parts import (
 from learner.bench.processes import ProcessPool
 from learner.bench.report import headline, markdown, meta
 from learner.bench.steps import learner_section, step_pairs, step_section
-from rollout.actor import RolloutPool, free_cpus, start_ray, stop_ray
+from rollout.actor import RolloutPool
+from rollout.ray_session import free_cpus, start_ray, stop_ray
 
 #: The paper's seconds per step (one pair, 9 sequential runs, a K80 GPU).
 PAPER_STEP_S = (1.5, 2.1)

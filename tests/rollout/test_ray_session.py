@@ -1,4 +1,4 @@
-"""Token authentication of the Ray instances the project starts (rollout.actor).
+"""Token authentication of the Ray instances the project starts (rollout.ray_session).
 
 Every local instance runs with ``RAY_AUTH_MODE=token`` and a token of its own in its
 temporary folder; nothing goes into the home directory, and a client without the
@@ -91,7 +91,7 @@ from pathlib import Path
 os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
 os.environ["RAY_AUTH_TOKEN"] = "users-own-cluster-token"
 import ray
-from rollout.actor import start_ray, stop_ray
+from rollout.ray_session import start_ray, stop_ray
 
 @ray.remote(num_cpus=1)
 def token_path():

@@ -13,7 +13,7 @@ import pytest
 
 from common.config import ConfigError, load_config
 from learner import train
-from rollout.actor import check_resources
+from rollout.ray_session import check_resources
 from rollout.resources import ACTOR_MB, machine_mb
 from tests.helpers.configs import FAST
 
