@@ -22,9 +22,9 @@ from common.guided_ransac import hypothesis_pool_log_prob
 from common.models.base import FeatureNet
 from common.models.ngransac import ngransac_inputs
 from common.types import Pair, RolloutResult, RolloutTask
-from learner.optim import make_optimizer, trainable_parameters
+from learner.optim import grad_norm, make_optimizer, trainable_parameters
 from learner.reinforce import reinforce_surrogate
-from learner.samples import PairSample, Replay
+from learner.samples import PairSample, Replay, make_task
 from learner.snr import RunningSNR, flat_group_grads
 
 
@@ -211,6 +211,7 @@ class Learner:
     ) -> tuple[PairSample, list[RolloutTask]]:
         sc = self.config.sampling
         nX, nM = sc.keypoint_samples, sc.match_samples
+        version = self.policy_version
         idx0, kpts0, desc0, logp0, sup0 = self._describe_samples(pair.image0, nX)
         idx1, kpts1, desc1, logp1, sup1 = self._describe_samples(pair.image1, nX)
         replay = (
@@ -236,28 +237,12 @@ class Learner:
                 replay.draws.append(draws)
                 replay.ngransac_inputs.append((m0, m1, ratio))
             for m in range(nM):
-                sel = draws_np[m]
-                run_id = x * nM + m
                 lw = weights[m] if weights is not None else None
                 log_weights.append(lw)
-                tasks.append(
-                    RolloutTask(
-                        pair_id=pair_id,
-                        run_id=run_id,
-                        kpts0=m0[sel].astype(np.float64),
-                        kpts1=m1[sel].astype(np.float64),
-                        K0=pair.K0,
-                        K1=pair.K1,
-                        T_0to1=pair.T_0to1,
-                        policy_version=self.policy_version,
-                        log_weights=(
-                            lw.detach().cpu().numpy().astype(np.float64)
-                            if lw is not None
-                            else None
-                        ),
-                        seed=self._task_seed(seed_step, pair_id, run_id),
-                    )
-                )
+                sel, key = draws_np[m], (pair_id, x * nM + m)
+                seed = self._task_seed(seed_step, *key)
+                task = make_task(pair, key, m0[sel], m1[sel], lw, seed, version)
+                tasks.append(task)
         sample = PairSample(
             pair_id=pair_id,
             logp_kpts=logp0 + logp1,
@@ -346,12 +331,12 @@ class Learner:
 
     def optimizer_step(self) -> dict[str, float]:
         """Apply the accumulated gradient; the policy version moves on by one."""
-        metrics = {"learner/grad_norm_features": _grad_norm(self.model)}
+        metrics = {"learner/grad_norm_features": grad_norm(self.model)}
         if self.snr is not None:
             self.snr.update(flat_group_grads(self.model))
             metrics.update(self.snr.metrics())
         if self.ngransac is not None:
-            metrics["learner/grad_norm_ngransac"] = _grad_norm(self.ngransac)
+            metrics["learner/grad_norm_ngransac"] = grad_norm(self.ngransac)
         for opt in (self.opt_features, self.opt_ngransac):
             if opt is not None:
                 opt.step()
@@ -409,8 +394,3 @@ class Learner:
         self.generator.set_state(state["generator"].cpu())
         if self.snr is not None and state.get("snr"):
             self.snr.load_state_dict(state["snr"])
-
-
-def _grad_norm(module: torch.nn.Module) -> float:
-    norms = [p.grad.detach().norm() for p in module.parameters() if p.grad is not None]
-    return float(torch.linalg.vector_norm(torch.stack(norms))) if norms else 0.0

@@ -1,5 +1,5 @@
 """The optimisers and the trainable part of the feature network (``train.optimizer``,
-``train.momentum``, ``train.train_groups``)."""
+``train.momentum``, ``train.train_groups``) and the gradient norm the step logs."""
 
 from __future__ import annotations
 
@@ -48,3 +48,9 @@ def trainable_parameters(
         if train:
             out.append(p)
     return out
+
+
+def grad_norm(module: torch.nn.Module) -> float:
+    """The L2 norm of ``module``'s accumulated gradient, all parameters together."""
+    norms = [p.grad.detach().norm() for p in module.parameters() if p.grad is not None]
+    return float(torch.linalg.vector_norm(torch.stack(norms))) if norms else 0.0

@@ -1,6 +1,7 @@
 """What the learner keeps of a pair between drawing its samples and receiving
 their black-box losses (:class:`PairSample`), and what a sample drawn without a
-graph needs to be rebuilt with newer weights (:class:`Replay`)."""
+graph needs to be rebuilt with newer weights (:class:`Replay`); the black-box task
+of one sampled match set (:func:`make_task`)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from common.types import Pair
+from common.types import Pair, RolloutTask
 
 
 @dataclass
@@ -43,3 +44,33 @@ class Replay:
     ngransac_inputs: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
     # per image: the support (1, H, W) the key points were drawn from (None: all)
     support: list[torch.Tensor | None]
+
+
+def make_task(
+    pair: Pair,
+    key: tuple[int, int],
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    log_weights: torch.Tensor | None,
+    seed: int,
+    version: int,
+) -> RolloutTask:
+    """The black-box run of the matches ``kpts0``/``kpts1`` ``(K, 2)`` drawn for
+    ``pair``; ``key`` is ``(pair_id, run_id)``, ``version`` the policy version that
+    drew them. NG-RANSAC's ``log_weights`` ``(K,)`` travel detached, as float64."""
+    return RolloutTask(
+        pair_id=key[0],
+        run_id=key[1],
+        kpts0=kpts0.astype(np.float64),
+        kpts1=kpts1.astype(np.float64),
+        K0=pair.K0,
+        K1=pair.K1,
+        T_0to1=pair.T_0to1,
+        policy_version=version,
+        log_weights=(
+            log_weights.detach().cpu().numpy().astype(np.float64)
+            if log_weights is not None
+            else None
+        ),
+        seed=seed,
+    )
