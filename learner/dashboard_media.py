@@ -21,20 +21,16 @@ import cv2
 import numpy as np
 import torch
 
-from common.config import Config, EstimatorConfig
+from common.config import Config
 from common.data import build_dataset
 from common.data.errors import BadInputError
-from common.eval_spec import open_dataset, parse_data, parse_methods
 from common.evaluation import (
     NetworkMethod,
-    build_method,
     eval_estimator_config,
     evaluate_pair,
     pair_rng,
 )
 from common.metrics import cumulative_curve
-from common.models.ngransac import load_ngransac
-from common.system import resolve_device
 from common.viz import (
     heatmap_difference,
     keypoint_distribution,
@@ -44,6 +40,7 @@ from common.viz import (
     side_by_side,
 )
 from learner.dashboard import Curves, Dashboard
+from rollout.evaluator import PairEvaluator
 
 SCENE_COLUMNS = [
     "scene", "pairs", "failures", "auc@5", "auc@10", "auc@20",
@@ -296,39 +293,32 @@ def actor_memory(*parts) -> dict[str, float]:
 def eval_match_pictures(cfg, pairs_per_folder: int = 1) -> dict[str, np.ndarray]:
     """Match pictures of ``rfp eval`` (a :class:`common.eval_spec.EvalConfig`): the
     first pairs of each ``--data`` folder under each method, ground-truth inliers
-    green, keyed ``SCENE/PAIR/LABEL``. The pair's estimator seed is the one the
-    evaluation used for it, so the caption's error is the one in results.json."""
-    device = resolve_device(cfg.device)
-    methods = [
-        build_method(s.features, s.weights, s.label, device, cfg.max_keypoints,
-                     cfg.nms_radius)
-        for s in parse_methods(cfg.features, cfg.weights)
-    ]  # fmt: skip
-    estimator = eval_estimator_config(
-        EstimatorConfig(name=cfg.estimator, ngransac_weights=cfg.ngransac_weights)
-    )
-    ngransac = None
-    if cfg.estimator == "ngransac":
-        ngransac = load_ngransac(cfg.ngransac_weights).to(device).eval()
+    green, keyed ``SCENE/PAIR/LABEL``. The methods, estimator and seeds are those
+    of the evaluation (:class:`rollout.evaluator.PairEvaluator`, ``--detection``
+    included), so the caption's error is the one in results.json. A pair that
+    cannot be read gets no picture; the evaluation reports it."""
+    ev = PairEvaluator(cfg, quiet=True)
     out: dict[str, np.ndarray] = {}
-    index = 0  # the running pair index of rfp eval: the seed of each pair
-    for text in cfg.data:
-        ds = open_dataset(parse_data(text), cfg)
-        n = len(ds) if cfg.max_pairs is None else min(len(ds), cfg.max_pairs)
-        for i in range(min(n, pairs_per_folder)):
+    for d, i, index in ev.items():
+        if i >= pairs_per_folder:
+            continue
+        ds = ev.datasets[d][1]
+        try:
             pair = ds[i]
-            for m in methods:
+        except BadInputError:
+            continue
+        for m in ev.methods:
+            with torch.no_grad():
                 rec = evaluate_pair(
-                    pair, m, estimator, pair_rng(cfg.seed, index + i), ngransac
+                    pair, m, ev.est_cfg, pair_rng(ev.seed, index), ev.ngransac
                 )
-                title = (
-                    f"{m.label} {pair.name}: error {rec['error']:.2f} deg, "
-                    f"{rec['gt_inliers']}/{rec['matches']} ground-truth inliers"
-                )
-                key, k = f"{ds.scene}/{pair.name}/{m.label}", 1
-                while key in out:  # the same folder or scene name given twice
-                    k += 1
-                    key = f"{ds.scene}#{k}/{pair.name}/{m.label}"
-                out[key] = matches_picture(pair, rec, title)
-        index += n
+            title = (
+                f"{m.label} {pair.name}: error {rec['error']:.2f} deg, "
+                f"{rec['gt_inliers']}/{rec['matches']} ground-truth inliers"
+            )
+            key, k = f"{ds.scene}/{pair.name}/{m.label}", 1
+            while key in out:  # the same folder or scene name given twice
+                k += 1
+                key = f"{ds.scene}#{k}/{pair.name}/{m.label}"
+            out[key] = matches_picture(pair, rec, title)
     return out

@@ -14,9 +14,19 @@ import math
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 
-from common.eval_spec import EvalConfig
+from common.config import EstimatorConfig
+from common.eval_spec import EvalConfig, open_dataset, parse_data
+from common.evaluation import (
+    build_method,
+    eval_estimator_config,
+    evaluate_pair,
+    pair_rng,
+)
+from common.viz import matches_picture
+from learner.dashboard_media import eval_match_pictures
 from learner.eval.pose import add_arguments, config_from_args, main, run
 from tests.conftest import SHARED
 
@@ -231,3 +241,34 @@ def test_ray_workers_give_the_same_numbers(tmp_path, ray_local):
         assert other["scenes"] == res["scenes"]
         assert other["mean"] == res["mean"]
     assert ray_local.is_initialized()
+
+
+def test_eval_pictures_use_the_evaluation_s_detection():
+    """``rfp eval``'s match pictures come from the evaluation's own methods: under
+    ``--detection native``, XFeat's native detection (they were once rebuilt with
+    the paper's whatever the flag said). Checked against pictures drawn from
+    records computed here, under each detection."""
+    cfg = EvalConfig(
+        data=(f"indoor:{TUM}",),
+        features=("xfeat",),
+        detection="native",
+        max_image_dim=160,
+        max_pairs=1,
+        progress=False,
+    )
+    pictures = eval_match_pictures(cfg)
+    pair = open_dataset(parse_data(cfg.data[0]), cfg)[0]
+    estimator = eval_estimator_config(EstimatorConfig(name=cfg.estimator))
+    drawn = {}
+    for detection in ("native", "paper"):
+        method = build_method("xfeat", label="xfeat", detection_name=detection)
+        rec = evaluate_pair(pair, method, estimator, pair_rng(cfg.seed, 0))
+        title = (
+            f"xfeat {pair.name}: error {rec['error']:.2f} deg, "
+            f"{rec['gt_inliers']}/{rec['matches']} ground-truth inliers"
+        )
+        drawn[detection] = matches_picture(pair, rec, title)
+    (key,) = pictures
+    assert key == f"tum_fr3_office/{pair.name}/xfeat"
+    assert np.array_equal(pictures[key], drawn["native"])
+    assert not np.array_equal(drawn["native"], drawn["paper"])
