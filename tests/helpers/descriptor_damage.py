@@ -137,7 +137,7 @@ def run_arm(
     measure(name)
     moved: dict[str, float] = {}
     for k, v in model.net.named_parameters():
-        group = group_name(f"net.{k}")
+        group = group_name(k)
         change = float((v.detach() - start[k]).abs().max())
         moved[group] = max(moved.get(group, 0.0), change)
     out["moved"] = moved
