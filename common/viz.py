@@ -285,16 +285,23 @@ def save_png(path: str | Path, image: np.ndarray) -> Path:
     return path
 
 
+def match_caption(pair, record: dict, prefix: str = "") -> str:
+    """The caption of :func:`matches_picture`: ``prefix`` (a method's label, a step),
+    the pair, its pose error and how many of its matches are ground-truth inliers."""
+    head = f"{prefix} {pair.name}" if prefix else pair.name
+    return (
+        f"{head}: error {record['error']:.2f} deg, "
+        f"{record['gt_inliers']}/{record['matches']} ground-truth inliers"
+    )
+
+
 def matches_picture(pair, record: dict, title: str | None = None) -> np.ndarray:
     """The matches of an :func:`common.evaluation.evaluate_pair` record on its pair,
-    ground-truth inliers green, outliers red, the pose error in the caption."""
+    ground-truth inliers green, outliers red; ``title`` by default
+    :func:`match_caption`'s."""
     vis = record["vis"]
     if title is None:
-        gt = vis["gt_inliers"]
-        title = (
-            f"{pair.name}: error {record['error']:.2f} deg, "
-            f"{int(gt.sum())}/{len(gt)} ground-truth inliers"
-        )
+        title = match_caption(pair, record)
     return draw_matches(
         pair.image0,
         pair.image1,

@@ -34,6 +34,7 @@ from common.metrics import cumulative_curve
 from common.viz import (
     heatmap_difference,
     keypoint_distribution,
+    match_caption,
     matches_picture,
     plot_cumulative_errors,
     save_png,
@@ -209,13 +210,9 @@ class TrainingMedia:
                 m.train(mode)
         base_step, base = self._baseline(step, heat)
         images = (pair.image0, pair.image1)
-        gt = record["vis"]["gt_inliers"]
         return {
             "matches": matches_picture(
-                pair,
-                record,
-                f"step {step} {pair.name}: error {record['error']:.2f} deg, "
-                f"{int(gt.sum())}/{len(gt)} ground-truth inliers (green)",
+                pair, record, match_caption(pair, record, f"step {step}") + " (green)"
             ),
             "heatmap": caption(
                 side_by_side(
@@ -312,10 +309,7 @@ def eval_match_pictures(cfg, pairs_per_folder: int = 1) -> dict[str, np.ndarray]
                 rec = evaluate_pair(
                     pair, m, ev.est_cfg, pair_rng(ev.seed, index), ev.ngransac
                 )
-            title = (
-                f"{m.label} {pair.name}: error {rec['error']:.2f} deg, "
-                f"{rec['gt_inliers']}/{rec['matches']} ground-truth inliers"
-            )
+            title = match_caption(pair, rec, m.label)
             key, k = f"{ds.scene}/{pair.name}/{m.label}", 1
             while key in out:  # the same folder or scene name given twice
                 k += 1

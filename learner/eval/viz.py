@@ -33,7 +33,7 @@ from common.evaluation import (
     pair_rng,
 )
 from common.system import resolve_device
-from common.viz import checkpoint_pictures, matches_picture, save_png
+from common.viz import checkpoint_pictures, match_caption, matches_picture, save_png
 from learner.eval.report import feature_flags
 
 
@@ -96,11 +96,7 @@ def main(cfg: VizConfig) -> Path:
         stem = f"{index:03d}"
         for m in methods:
             rec = evaluate_pair(pair, m, est_cfg, pair_rng(cfg.seed, index))
-            title = (
-                f"{m.label} {pair.name}: error {rec['error']:.2f} deg, "
-                f"{rec['gt_inliers']}/{rec['matches']} ground-truth inliers"
-            )
-            pic = matches_picture(pair, rec, title)
+            pic = matches_picture(pair, rec, match_caption(pair, rec, m.label))
             save_png(out / f"{stem}_matches_{_slug(m.label)}.png", pic)
         if compare:
             for name, pic in checkpoint_pictures(methods[0], methods[1], pair).items():

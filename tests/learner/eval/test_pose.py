@@ -25,7 +25,7 @@ from common.evaluation import (
     evaluate_pair,
     pair_rng,
 )
-from common.viz import matches_picture
+from common.viz import match_caption, matches_picture
 from learner.dashboard_media import eval_match_pictures
 from learner.eval.pose import add_arguments, config_from_args, main, run
 from tests.conftest import SHARED
@@ -263,10 +263,7 @@ def test_eval_pictures_use_the_evaluation_s_detection():
     for detection in ("native", "paper"):
         method = build_method("xfeat", label="xfeat", detection_name=detection)
         rec = evaluate_pair(pair, method, estimator, pair_rng(cfg.seed, 0))
-        title = (
-            f"xfeat {pair.name}: error {rec['error']:.2f} deg, "
-            f"{rec['gt_inliers']}/{rec['matches']} ground-truth inliers"
-        )
+        title = match_caption(pair, rec, "xfeat")
         drawn[detection] = matches_picture(pair, rec, title)
     (key,) = pictures
     assert key == f"tum_fr3_office/{pair.name}/xfeat"
