@@ -83,7 +83,14 @@ class ModelConfig:
 @dataclass(frozen=True)
 class SamplingConfig:
     num_keypoints: int = 600
-    """Key points drawn per image (with replacement) from the heat map."""
+    """Key points drawn per image from the heat map."""
+    replacement: bool = True
+    """Draw key points i.i.d. with replacement (the paper's) or, false, without:
+    an ordered Plackett-Luce sample (Gumbel top-k) of ``num_keypoints`` distinct
+    pixels (all of the support when it holds fewer). Its most likely set is the
+    test procedure's top-k, so the reward scores the points the test keeps; with
+    replacement 2000 draws from XFeat's ~2,900 test candidates hold 1,100-1,300
+    distinct points."""
     keypoint_samples: int = 3
     """Key-point samples n_X per pair."""
     match_samples: int = 3

@@ -41,22 +41,45 @@ def keypoint_log_density(
     return flat - torch.logsumexp(flat, dim=1, keepdim=True)
 
 
-def keypoint_log_prob(log_density: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """Log-probability of key-point sets drawn i.i.d. with replacement.
+def keypoint_log_prob(
+    log_density: torch.Tensor, idx: torch.Tensor, replacement: bool = True
+) -> torch.Tensor:
+    """Log-probability of key-point sets drawn from the density.
 
-    ``log P(X) = sum_i log P(x_i)``: a pixel drawn twice counts twice. (The public
-    code counted each distinct pixel once, a biased estimator; not reproduced.)
+    With replacement (the paper's): i.i.d. draws, ``log P(X) = sum_i log P(x_i)``;
+    a pixel drawn twice counts twice. (The public code counted each distinct pixel
+    once, a biased estimator; not reproduced.)
+
+    Without replacement: an ordered Plackett-Luce sample (what Gumbel top-k draws),
+    ``log P(X) = sum_j [log P(x_j) - log(1 - sum_{k<j} P(x_k))]``, each remaining
+    mass written as the drawn suffix plus the pixels never drawn so no
+    ``1 - cumsum`` cancels in float32.
 
     Args:
         log_density: ``(..., P)`` from :func:`keypoint_log_density`.
-        idx: ``(..., S, N)`` flat pixel indices of S samples of N draws each;
-            ``...`` matches ``log_density``'s batch dimensions.
+        idx: ``(..., S, N)`` flat pixel indices of S samples of N draws each, in
+            draw order; ``...`` matches ``log_density``'s batch dimensions.
 
     Returns:
         ``(..., S)``.
     """
     expanded = log_density.unsqueeze(-2).expand(*idx.shape[:-1], log_density.shape[-1])
-    return expanded.gather(-1, idx).sum(-1)
+    drawn = expanded.gather(-1, idx)  # (..., S, N)
+    if replacement:
+        return drawn.sum(-1)
+    left_out = expanded.scatter(-1, idx, float("-inf"))  # (..., S, P)
+    has_left = torch.isfinite(left_out).any(-1)  # (..., S)
+    # logsumexp over nothing but -inf has a NaN gradient: zeros stand in where the
+    # sample took the whole support, and the where drops them.
+    safe = torch.where(has_left.unsqueeze(-1), left_out, torch.zeros_like(left_out))
+    log_left = torch.where(
+        has_left,
+        torch.logsumexp(safe, -1),
+        torch.full_like(has_left, -torch.inf, dtype=drawn.dtype),
+    )
+    suffix = torch.logcumsumexp(drawn.flip(-1), -1).flip(-1)  # (..., S, N)
+    remaining = torch.logaddexp(suffix, log_left.unsqueeze(-1))
+    return (drawn - remaining).sum(-1)
 
 
 def sample_keypoints(
@@ -64,23 +87,43 @@ def sample_keypoints(
     num_samples: int,
     num_keypoints: int,
     generator: torch.Generator | None = None,
+    replacement: bool = True,
 ) -> torch.Tensor:
-    """Draw ``num_samples`` sets of ``num_keypoints`` pixels i.i.d. from the density.
+    """Draw ``num_samples`` sets of ``num_keypoints`` pixels from the density.
+
+    With replacement: i.i.d. draws. Without: Gumbel top-k, an ordered
+    Plackett-Luce sample of distinct pixels; an image whose support holds fewer
+    pixels gives all of them, so N is the smaller of ``num_keypoints`` and the
+    smallest support in the batch.
 
     Args:
         log_density: ``(B, P)`` from :func:`keypoint_log_density`.
 
     Returns:
-        ``(B, S, N)`` flat pixel indices (``y * W + x``).
+        ``(B, S, N)`` flat pixel indices (``y * W + x``), in draw order.
     """
     B, P = log_density.shape
-    # Sampling needs no gradient; exp of the detached log-density is the exact
+    # Sampling needs no gradient; the detached log-density is the exact
     # distribution whose log-probability keypoint_log_prob differentiates.
-    probs = log_density.detach().exp()
-    idx = torch.multinomial(
-        probs, num_samples * num_keypoints, replacement=True, generator=generator
-    )  # (B, S * N)
-    return idx.view(B, num_samples, num_keypoints)
+    ld = log_density.detach()
+    if replacement:
+        idx = torch.multinomial(
+            ld.exp(), num_samples * num_keypoints, replacement=True, generator=generator
+        )  # (B, S * N)
+        return idx.view(B, num_samples, num_keypoints)
+    N = min(num_keypoints, int(torch.isfinite(ld).sum(-1).min()))
+    u = torch.rand(B, num_samples, P, generator=generator, device=ld.device)
+    # -log(-log u) is a standard Gumbel; the clamp keeps u = 0 finite.
+    gumbel = -torch.log(-torch.log(u.clamp(min=1e-20)))
+    keys = ld.unsqueeze(1) + gumbel  # (B, S, P)
+    return keys.topk(N, dim=-1, sorted=True).indices  # (B, S, N)
+
+
+def num_distinct(idx: torch.Tensor) -> torch.Tensor:
+    """Distinct pixels of each set of draws ``(..., N)``, as ``(...,)``."""
+    if idx.shape[-1] == 0:
+        return idx.new_zeros(idx.shape[:-1])
+    return (idx.sort(-1).values.diff(dim=-1) != 0).sum(-1) + 1
 
 
 def index_to_pixel(idx: torch.Tensor, width: int) -> torch.Tensor:

@@ -126,11 +126,14 @@ class Learner:
         nM = self.config.sampling.match_samples
         logps, descs = [], []
         images = (r.pair.image0, r.pair.image1)
+        replacement = self.config.sampling.replacement
         for image, idx, support in zip(images, r.kpt_idx, r.support, strict=True):
             # The support the draws came from, not today's: the draws' probability
             # is conditional on it, and a drawn pixel may have left today's.
             log_density, desc_map, _ = self._forward(image, support)
-            logps.append(sampling.keypoint_log_prob(log_density, idx[None])[0])
+            logps.append(
+                sampling.keypoint_log_prob(log_density, idx[None], replacement)[0]
+            )
             descs.append(self._describe(desc_map, idx, image.shape[1]))
         logp_matches = []
         for x, ((i0, i1), draws) in enumerate(zip(r.mnn, r.draws, strict=True)):
@@ -192,9 +195,11 @@ class Learner:
         ``desc (S, N, D)``, ``log P(X)`` ``(S,)`` and the support drawn from
         (None: the whole image)."""
         log_density, desc_map, support = self._forward(image)
-        N = self.config.sampling.num_keypoints
-        idx = sampling.sample_keypoints(log_density, num_samples, N, self.generator)
-        logp = sampling.keypoint_log_prob(log_density, idx)[0]  # (S,)
+        sc = self.config.sampling
+        idx = sampling.sample_keypoints(
+            log_density, num_samples, sc.num_keypoints, self.generator, sc.replacement
+        )  # (1, S, N)
+        logp = sampling.keypoint_log_prob(log_density, idx, sc.replacement)[0]  # (S,)
         kpts = sampling.index_to_pixel(idx[0], image.shape[1])  # (S, N, 2)
         desc = self._describe(desc_map, idx[0], image.shape[1])
         return idx[0], kpts, desc, logp, support
@@ -249,6 +254,9 @@ class Learner:
             logp_matches=torch.stack(logp_matches),  # (nX, nM)
             num_mnn=num_mnn,
             num_drawn=num_drawn,
+            num_distinct=(
+                (sampling.num_distinct(idx0) + sampling.num_distinct(idx1)) / 2
+            ).tolist(),
             log_weights=log_weights,
             replay=replay,
         )
@@ -325,6 +333,9 @@ class Learner:
         return {
             "learner/surrogate": float(total.detach()),
             "train/keypoints": float(sc.num_keypoints),
+            "train/distinct_keypoints": float(
+                np.mean([np.mean(s.num_distinct) for s in samples])
+            ),
             "train/mnn": float(np.mean([np.mean(s.num_mnn) for s in samples])),
             "train/matches": float(np.mean([np.mean(s.num_drawn) for s in samples])),
         }

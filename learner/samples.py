@@ -17,7 +17,8 @@ from common.types import Pair, RolloutTask
 class PairSample:
     """One pair's samples with their graph, waiting for the black-box losses.
 
-    ``logp_kpts`` ``(n_X,)``, ``logp_matches`` ``(n_X, n_M)``; ``log_weights`` holds
+    ``logp_kpts`` ``(n_X,)``, ``logp_matches`` ``(n_X, n_M)``; ``num_distinct``
+    the distinct key points per image of each key-point sample; ``log_weights`` holds
     NG-RANSAC's per-run log weights ``(k,)`` (differentiable) when it is used.
     """
 
@@ -26,6 +27,7 @@ class PairSample:
     logp_matches: torch.Tensor
     num_mnn: list[int]
     num_drawn: list[int]
+    num_distinct: list[float] = field(default_factory=list)
     log_weights: list[torch.Tensor | None] = field(default_factory=list)
     replay: Replay | None = None
 

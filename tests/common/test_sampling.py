@@ -71,6 +71,64 @@ def test_keypoint_log_prob_is_sum_over_draws():
     )
 
 
+def test_keypoint_draws_without_replacement_follow_plackett_luce():
+    """Gumbel top-k over a 2x3 heat map with a 5-pixel support, N = 2: each of
+    the 20 ordered pairs of distinct pixels comes up with the frequency
+    exp(keypoint_log_prob(replacement=False)); the probabilities are checked by
+    hand (P(a then b) = p_a p_b / (1 - p_a)) and sum to 1 over the enumeration."""
+    g = torch.Generator().manual_seed(3)
+    logits = torch.tensor([[[0.5, -1.0, 2.0], [0.0, 1.0, -0.5]]])  # (1, 2, 3)
+    support = torch.tensor([[[True, True, True], [False, True, True]]])
+    log_density = sampling.keypoint_log_density(logits, support)
+    idx = sampling.sample_keypoints(log_density, 200000, 2, g, replacement=False)
+    assert idx.shape == (1, 200000, 2)
+    assert (idx[0, :, 0] != idx[0, :, 1]).all()
+    inside = [0, 1, 2, 4, 5]
+    pairs = torch.tensor(list(itertools.permutations(inside, 2)))  # (20, 2)
+    probs = sampling.keypoint_log_prob(
+        log_density, pairs.unsqueeze(0), replacement=False
+    )[0].exp()
+    p = log_density[0].exp()
+    for (a, b), q in zip(pairs.tolist(), probs.tolist(), strict=True):
+        assert q == pytest.approx((p[a] * p[b] / (1 - p[a])).item(), rel=1e-5)
+    assert probs.sum().item() == pytest.approx(1.0, abs=1e-6)
+    codes = idx[0, :, 0] * 6 + idx[0, :, 1]
+    observed = torch.bincount(codes, minlength=36).double()
+    pair_codes = pairs[:, 0] * 6 + pairs[:, 1]
+    assert observed.sum() == observed[pair_codes].sum()
+    assert _chi2_pvalue(observed[pair_codes], probs.double()) > 1e-3
+
+
+def test_plackett_luce_gradient_and_a_sample_of_the_whole_support():
+    """The enumerated probabilities of ordered triples sum to 1 for any logits, so
+    their gradient is 0; a request for more pixels than the support holds draws
+    the whole support (every order of 3 pixels, probabilities summing to 1) with
+    a finite gradient."""
+    logits = torch.tensor([[0.3, -0.7, 1.1, 0.2]], requires_grad=True)  # (1, 4)
+    ld = sampling.keypoint_log_density(logits)
+    triples = torch.tensor(list(itertools.permutations(range(4), 3)))  # (24, 3)
+    total = sampling.keypoint_log_prob(ld, triples[None], replacement=False).exp()
+    total.sum().backward()
+    assert total.sum().item() == pytest.approx(1.0, abs=1e-6)
+    assert logits.grad.abs().max().item() < 1e-6
+
+    lg = logits.detach().clone().requires_grad_(True)
+    support = torch.tensor([[True, False, True, True]])
+    ld = sampling.keypoint_log_density(lg, support)
+    idx = sampling.sample_keypoints(ld, 5, 10, replacement=False)
+    assert idx.shape == (1, 5, 3)
+    assert sorted(idx[0, 0].tolist()) == [0, 2, 3]
+    orders = torch.tensor(list(itertools.permutations([0, 2, 3])))  # (6, 3)
+    logp = sampling.keypoint_log_prob(ld, orders[None], replacement=False)
+    assert logp.exp().sum().item() == pytest.approx(1.0, abs=1e-6)
+    logp[0, 0].backward()
+    assert torch.isfinite(lg.grad).all()
+    # With the whole support drawn, P(order) = p_a p_b / (1 - p_a) * 1.
+    p = ld[0].exp()
+    expected = (p[0] * p[2] / (1 - p[0])).log().item()
+    assert logp[0, 0].item() == pytest.approx(expected, rel=1e-5)
+
+
 def test_match_sets_follow_log_prob():
     g = torch.Generator().manual_seed(1)
     dist = torch.tensor([0.2, 0.9, 0.5, 1.3])

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses as dc
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -128,6 +129,46 @@ def test_rebuild_uses_the_weights_of_the_update_step(candidates):
         expected += log_density[idx].sum(dim=1)
     torch.testing.assert_close(rebuilt.logp_kpts.detach(), expected)
     assert not torch.allclose(expected, stale)
+
+
+def test_draws_without_replacement_are_distinct_and_rebuilt_as_plackett_luce():
+    """``sampling.replacement=false``: every sample holds N distinct test
+    candidates, and its rebuilt log-probability is the ordered draw's
+    ``sum_j log p_j - log(1 - sum_{k<j} p_k)``, summed here in float64 by a loop."""
+    cfg = _config(
+        "sampling.candidates=test",
+        "sampling.replacement=false",
+        "sampling.num_keypoints=40",
+    )
+    N = cfg.sampling.num_keypoints
+    pair = build_dataset(cfg.data, "train")[0]
+    learner = _learner(cfg, ngransac=False)
+    images = (pair.image0, pair.image1)
+    drawn_from = [_test_candidates(learner.model, im) for im in images]
+    samples, _ = learner.sample([pair], [0], graph=False)
+    assert samples[0].num_distinct == [float(N)] * cfg.sampling.keypoint_samples
+    expected = torch.zeros(cfg.sampling.keypoint_samples, dtype=torch.float64)
+    for image, idx, cands in zip(
+        images, samples[0].replay.kpt_idx, drawn_from, strict=True
+    ):
+        assert len(cands) > N and torch.isin(idx, cands).all()
+        x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
+        with torch.no_grad():
+            score, _ = learner.model(x)
+            logits = learner.model.keypoint_logits(score, image.shape[:2])
+        p = torch.softmax(logits.flatten()[cands].double(), 0)
+        p = torch.zeros(logits.numel(), dtype=torch.float64).index_put((cands,), p)
+        for s, row in enumerate(idx.tolist()):
+            assert len(set(row)) == N
+            taken = 0.0
+            for i in row:
+                expected[s] += math.log(p[i]) - math.log(1.0 - taken)
+                taken += float(p[i])
+    rebuilt = learner.rebuild(samples[0])
+    torch.testing.assert_close(
+        rebuilt.logp_kpts.detach().double(), expected, rtol=1e-4, atol=1e-2
+    )
+    torch.testing.assert_close(rebuilt.logp_kpts.detach(), samples[0].logp_kpts)
 
 
 def _lines(run_dir: Path) -> list[dict]:
