@@ -24,7 +24,7 @@ from common.models.ngransac import ngransac_inputs
 from common.types import Pair, RolloutResult, RolloutTask
 from learner.optim import grad_norm, make_optimizer, trainable_parameters
 from learner.reinforce import reinforce_surrogate
-from learner.samples import PairSample, Replay, make_task
+from learner.samples import PairSample, Replay, make_task, sample_metrics
 from learner.snr import RunningSNR, flat_group_grads
 
 
@@ -332,12 +332,7 @@ class Learner:
             total.backward()
         return {
             "learner/surrogate": float(total.detach()),
-            "train/keypoints": float(sc.num_keypoints),
-            "train/distinct_keypoints": float(
-                np.mean([np.mean(s.num_distinct) for s in samples])
-            ),
-            "train/mnn": float(np.mean([np.mean(s.num_mnn) for s in samples])),
-            "train/matches": float(np.mean([np.mean(s.num_drawn) for s in samples])),
+            **sample_metrics(samples, sc.num_keypoints),
         }
 
     def optimizer_step(self) -> dict[str, float]:

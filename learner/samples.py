@@ -1,7 +1,8 @@
 """What the learner keeps of a pair between drawing its samples and receiving
 their black-box losses (:class:`PairSample`), and what a sample drawn without a
 graph needs to be rebuilt with newer weights (:class:`Replay`); the black-box task
-of one sampled match set (:func:`make_task`)."""
+of one sampled match set (:func:`make_task`) and a step's sample counts
+(:func:`sample_metrics`)."""
 
 from __future__ import annotations
 
@@ -76,3 +77,18 @@ def make_task(
         ),
         seed=seed,
     )
+
+
+def sample_metrics(samples: list[PairSample], num_keypoints: int) -> dict[str, float]:
+    """A step's means over its pairs: key points drawn and distinct per image,
+    MNN matches and matches drawn per key-point sample."""
+
+    def mean(name: str) -> float:
+        return float(np.mean([np.mean(getattr(s, name)) for s in samples]))
+
+    return {
+        "train/keypoints": float(num_keypoints),
+        "train/distinct_keypoints": mean("num_distinct"),
+        "train/mnn": mean("num_mnn"),
+        "train/matches": mean("num_drawn"),
+    }
