@@ -188,7 +188,8 @@ def learner_pair_cost(
     """Seconds per stage of one pair, in the order of ``Learner._sample_pair``.
 
     forward: both images through the backbone; keypoints: heat map, log density,
-    ``n_X`` draws of N pixels, their log-probability and descriptor look-up;
+    ``n_X`` draws of N pixels (``sc.replacement`` as in training), their
+    log-probability and descriptor look-up;
     mnn: the ``n_X`` mutual-nearest-neighbour matchings; matches: ``n_M`` match draws
     per key-point sample, their log-probability and the task arrays copied to the
     CPU; backward: the REINFORCE surrogate of ``n_X * n_M`` (random) losses.
@@ -203,12 +204,14 @@ def learner_pair_cost(
         for (score, desc_map), im in zip(outs, (pair.image0, pair.image1), strict=True):
             logits = model.keypoint_logits(score, im.shape[:2])  # (1, H, W)
             log_density = sampling.keypoint_log_density(logits)
-            idx = sampling.sample_keypoints(log_density, nX, N, generator)
-            logp.append(sampling.keypoint_log_prob(log_density, idx)[0])  # (S,)
+            idx = sampling.sample_keypoints(
+                log_density, nX, N, generator, sc.replacement
+            )  # (1, S, N)
+            logp.append(sampling.keypoint_log_prob(log_density, idx, sc.replacement)[0])
             k = sampling.index_to_pixel(idx[0], im.shape[1])  # (S, N, 2)
             d = model.describe(desc_map, k.reshape(1, -1, 2))  # (1, S * N, D)
             kpts.append(k)
-            desc.append(d.view(nX, N, -1))
+            desc.append(d.view(nX, idx.shape[-1], -1))
     with timer("mnn"):
         mnns = [
             sampling.mutual_nearest_neighbours(desc[0][x], desc[1][x], kpts[1][x])

@@ -3,17 +3,27 @@ of its figures (behaviour, not speed: no timing is asserted against a target).""
 
 from __future__ import annotations
 
+import dataclasses as dc
 import json
 import math
 import os
 
 import numpy as np
 import pytest
+import torch
 
+from common.config import load_config
+from common.data import build_dataset
 from common.geometry import essential_from_pose
 from learner.bench.bench import BenchConfig, actor_counts, resolve
-from learner.bench.parts import stats_ms, synthetic_correspondences
+from learner.bench.parts import (
+    LEARNER_STAGES,
+    learner_cost,
+    stats_ms,
+    synthetic_correspondences,
+)
 from learner.cli import main as cli_main
+from tests.helpers.configs import FAST
 
 # Seconds, not minutes: random SuperPoint at 64x96, PoseLib's RANSAC, one repeat.
 TINY = [
@@ -316,3 +326,15 @@ def test_stats_ms_by_hand():
     assert s["median_ms"] == pytest.approx(3.0)
     assert s["q25_ms"] == pytest.approx(2.0) and s["q75_ms"] == pytest.approx(4.0)
     assert (s["min_ms"], s["max_ms"]) == pytest.approx((1.0, 10.0))
+
+
+@pytest.mark.parametrize("replacement", [True, False])
+def test_learner_cost_times_the_training_draw_scheme(replacement):
+    """The learner's stages are timed under the draw scheme training uses; a tiny
+    random SuperPoint's support (every pixel here) is larger than N."""
+    cfg = load_config(None, FAST)
+    pair = build_dataset(cfg.data, "train")[0]
+    sc = dc.replace(cfg.sampling, replacement=replacement)
+    (row,) = learner_cost("superpoint", torch.device("cpu"), [pair], sc, repeats=1)
+    assert all(_positive(row[f"{s}_ms"]) for s in LEARNER_STAGES)
+    assert row["num_mnn"] > 0
