@@ -49,6 +49,8 @@ def test_run_directory_contents(tmp_path):
         "rollout/staleness_max",
     ):
         assert key in first, key
+    # Drawn with replacement (the default), some pixels come twice.
+    assert 0 < first["train/distinct_keypoints"] <= first["train/keypoints"]
     # 2 pairs x 9 runs per step.
     assert first["rollout/runs"] == 18
     assert first["rollout/staleness_max"] == 0
