@@ -89,9 +89,8 @@ class SamplingConfig:
     an ordered Plackett-Luce sample (Gumbel top-k) of ``num_keypoints`` distinct
     pixels (all of the support when it holds fewer). With ``candidates=test`` its
     most likely set is the test procedure's top-k, so the reward scores the points
-    the test keeps; with
-    replacement 2000 draws from XFeat's ~2,900 test candidates hold 1,100-1,300
-    distinct points."""
+    the test keeps; with replacement 2000 draws from XFeat's ~2,900 test
+    candidates hold 1,100-1,300 distinct points."""
     keypoint_samples: int = 3
     """Key-point samples n_X per pair."""
     match_samples: int = 3
