@@ -90,6 +90,15 @@ def _test_candidates(model, image: np.ndarray) -> torch.Tensor:
     return kpts[:, 1] * image.shape[1] + kpts[:, 0]
 
 
+def _keypoint_logits(model, image: np.ndarray) -> torch.Tensor:
+    """The training distribution's per-pixel log-scores ``(1, H, W)``, computed
+    here from the image rather than by the learner."""
+    x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
+    with torch.no_grad():
+        score, _ = model(x)
+        return model.keypoint_logits(score, image.shape[:2])
+
+
 @pytest.mark.parametrize("candidates", ["image", "test"])
 def test_rebuild_uses_the_weights_of_the_update_step(candidates):
     """Rebuilt log-probabilities are the draws' under the new weights; with
@@ -116,10 +125,7 @@ def test_rebuild_uses_the_weights_of_the_update_step(candidates):
     for image, idx, cands in zip(
         images, samples[0].replay.kpt_idx, drawn_from, strict=True
     ):
-        x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
-        with torch.no_grad():
-            score, _ = learner.model(x)
-            logits = learner.model.keypoint_logits(score, image.shape[:2])
+        logits = _keypoint_logits(learner.model, image)
         flat = logits.flatten()
         if candidates == "test":
             # The support of the draws (``cands``), which the new weights moved.
@@ -152,10 +158,7 @@ def test_draws_without_replacement_are_distinct_and_rebuilt_as_plackett_luce():
         images, samples[0].replay.kpt_idx, drawn_from, strict=True
     ):
         assert len(cands) > N and torch.isin(idx, cands).all()
-        x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
-        with torch.no_grad():
-            score, _ = learner.model(x)
-            logits = learner.model.keypoint_logits(score, image.shape[:2])
+        logits = _keypoint_logits(learner.model, image)
         p = torch.softmax(logits.flatten()[cands].double(), 0)
         p = torch.zeros(logits.numel(), dtype=torch.float64).index_put((cands,), p)
         for s, row in enumerate(idx.tolist()):
