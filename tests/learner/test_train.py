@@ -49,7 +49,7 @@ def test_run_directory_contents(tmp_path):
         "rollout/staleness_max",
     ):
         assert key in first, key
-    # Drawn with replacement (the default), some pixels come twice.
+    # With replacement (the default) a pixel can come twice: at most the draws.
     assert 0 < first["train/distinct_keypoints"] <= first["train/keypoints"]
     # 2 pairs x 9 runs per step.
     assert first["rollout/runs"] == 18
