@@ -60,6 +60,11 @@ class DataConfig:
     """Synthetic image height in pixels."""
     image_width: int = 320
     """Synthetic image width in pixels."""
+    pairs_per_scene: int | None = None
+    """Training: at most this many pairs of each scene (each folder of a
+    multi-folder ``path``) per epoch, a fresh random subset each epoch, so a scene
+    with many pairs does not outweigh the rest (LoFTR's and DISK's per-scene
+    sampling); None: every pair once per epoch."""
     val_path: str | None = None
     """Optional validation folder (any layout, detected), or a comma-separated list
     of ``[FORMAT:]PATH`` as for ``multi``; synthetic when None."""

@@ -67,6 +67,8 @@ def config_problems(config: Config) -> list[str]:
     out += [
         f"{k}: must be at least 0, got {v}" for k, v in non_negative.items() if v < 0
     ]
+    if d.pairs_per_scene is not None and d.pairs_per_scene < 1:
+        out.append(f"data.pairs_per_scene: at least 1 or null, got {d.pairs_per_scene}")
     if not 0 < s.match_fraction <= 1:
         out.append(f"sampling.match_fraction: in (0, 1], got {s.match_fraction}")
     if d.source != "synthetic" and d.path is None:

@@ -24,43 +24,71 @@ class PairStream:
 
     The order is a fresh permutation per epoch from ``(seed, epoch)``, so the
     position in the stream (``cursor``) is all a checkpoint needs to continue it.
+    With ``pairs_per_scene`` an epoch holds at most that many pairs of each scene
+    (the folders of a multi-folder dataset), a fresh random subset each epoch, so
+    a scene with many pairs does not outweigh the others.
     """
 
-    def __init__(self, dataset, seed: int, cursor: int = 0) -> None:
+    def __init__(
+        self, dataset, seed: int, cursor: int = 0, pairs_per_scene: int | None = None
+    ) -> None:
         if len(dataset) == 0:
             raise ValueError("the training dataset has no pairs")
+        if pairs_per_scene is not None and pairs_per_scene < 1:
+            raise ValueError(f"pairs_per_scene: at least 1, got {pairs_per_scene}")
         self.dataset = dataset
         self.seed = seed
         self.cursor = cursor
+        self.pairs_per_scene = pairs_per_scene
+        starts = list(getattr(dataset, "starts", [0, len(dataset)]))
+        # [(start, stop)] per scene
+        self.scenes = list(zip(starts[:-1], starts[1:], strict=True))
+        cap = pairs_per_scene or len(dataset)
+        self.epoch_length = sum(min(cap, b - a) for a, b in self.scenes)
+        self._order: tuple[int, np.ndarray] | None = None  # (epoch, its order)
         self.skipped = 0
         self.skip_reasons: list[str] = []
         #: Each bad pair met, as its error message (file, line, field, reason),
         #: with the times it was skipped (once per epoch): the run's summary.
         self.bad: dict[str, int] = {}
 
+    def epoch_order(self, epoch: int) -> np.ndarray:
+        """The dataset indices of ``epoch``, in the order they are drawn."""
+        rng = np.random.default_rng([self.seed, epoch])
+        if self.pairs_per_scene is None:
+            return rng.permutation(len(self.dataset))
+        subsets = [
+            a + rng.choice(b - a, size=min(self.pairs_per_scene, b - a), replace=False)
+            for a, b in self.scenes
+        ]
+        return rng.permutation(np.concatenate(subsets))
+
     def _index(self, position: int) -> int:
-        n = len(self.dataset)
-        epoch, offset = divmod(position, n)
-        perm = np.random.default_rng([self.seed, epoch]).permutation(n)
-        return int(perm[offset])
+        epoch, offset = divmod(position, self.epoch_length)
+        if self._order is None or self._order[0] != epoch:
+            self._order = (epoch, self.epoch_order(epoch))
+        return int(self._order[1][offset])
 
     def next_batch(self, batch_size: int) -> tuple[list[Pair], list[int]]:
         pairs, ids = [], []
-        misses = 0
+        # The distinct pairs missed since the last good one: only when that is all
+        # of them is nothing readable (a run of misses can repeat a pair across an
+        # epoch boundary, or across epochs' subsets with pairs_per_scene).
+        missed: set[int] = set()
         while len(pairs) < batch_size:
             idx = self._index(self.cursor)
             self.cursor += 1
             try:
                 pairs.append(self.dataset[idx])
                 ids.append(idx)
-                misses = 0
+                missed.clear()
             except BadInputError as e:
                 # A bad pair costs that pair only: count it, say why, keep training.
                 self.skipped += 1
                 self.skip_reasons.append(str(e))
                 self.bad[str(e)] = self.bad.get(str(e), 0) + 1
-                misses += 1
-                if misses >= len(self.dataset):
+                missed.add(idx)
+                if len(missed) == len(self.dataset):
                     raise ValueError(
                         f"every training pair is unreadable; last error: {e}"
                     ) from e

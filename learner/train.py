@@ -98,7 +98,11 @@ def main(
     model, message = build_backbone(config.model)
     print(message)
     learner = Learner(config, model, device, ngransac=build_ngransac(config))
-    stream = PairStream(build_dataset(config.data, "train"), tc.seed)
+    stream = PairStream(
+        build_dataset(config.data, "train"),
+        tc.seed,
+        pairs_per_scene=config.data.pairs_per_scene,
+    )
     metrics_path = run_dir / "metrics.jsonl"
     saved = {"step": None}  # the step of the last checkpoint written or loaded
     if resume:

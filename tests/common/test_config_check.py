@@ -34,7 +34,7 @@ def test_every_problem_is_named_with_its_choices(tmp_path):
         estimator=dict(name="magsac"),
         train=dict(max_staleness=2, workers=-1, device="gpu", batch_size=0),
         wandb=dict(mode="on"),
-        data=dict(source="pairs"),
+        data=dict(source="pairs", pairs_per_scene=0),
     )
     problems = config_problems(bad)
     expected = [
@@ -47,6 +47,7 @@ def test_every_problem_is_named_with_its_choices(tmp_path):
         "train.device: 'gpu' is not auto, cpu, cuda or cuda:N",
         "train.batch_size: must be at least 1, got 0",
         "train.workers: must be at least 0, got -1",
+        "data.pairs_per_scene: at least 1 or null, got 0",
         "sampling.match_fraction: in (0, 1], got 0.0",
         "data.path: required for data.source=pairs",
         f"model.weights: {tmp_path / 'none.pth'} does not exist",
