@@ -9,7 +9,10 @@ size, backbone and weights, sampling and black box.
 
 ``snr``: ``--estimates K`` independent REINFORCE estimates (one step of one pair
 each, new key-point and match draws and RANSAC seeds) on each of ``--pairs P``
-pairs spread over the split; per group :func:`learner.snr.snr_from_samples`.
+pairs spread over the split; per group :func:`learner.snr.snr_from_samples`,
+and per scene where the noise comes from (each pair's ``tr Sigma_p`` and its runs'
+losses: a scene of pairs that RANSAC cannot solve gives losses that vary by tens
+of degrees run to run, and a noise that drowns the other scenes').
 Writes ``snr.json``, ``snr.md`` and ``snr.png`` into ``--output``.
 
 ``keypoints``: :func:`learner.keypoint_match.keypoint_match` on both images of
@@ -82,14 +85,17 @@ def measure_snr(config: Config, pairs: list, estimates: int) -> dict:
     learner = Learner(config, model, "cpu")
     blackbox = make_pool(config)
     grads: dict[str, list[list[np.ndarray]]] = {}
+    losses: list[list[float]] = []
     t0 = time.perf_counter()
     try:
         for p, pair in enumerate(pairs):
             for g in grads.values():
                 g.append([])
+            losses.append([])
             for k in range(estimates):
                 samples, tasks = learner.sample([pair], [0], step=p * estimates + k)
                 results = blackbox.run(tasks)
+                losses[p] += [r.loss for r in results]
                 learner.zero_grad()
                 learner.backward(samples, results)
                 flat = flat_group_grads(learner.model)
@@ -105,7 +111,40 @@ def measure_snr(config: Config, pairs: list, estimates: int) -> dict:
     sizes = {n: int(p.numel()) for n, p in _group_sizes(learner.model).items()}
     for name in out:
         out[name]["parameters"] = sizes.get(name, sum(sizes.values()))
-    return {"groups": out, "seconds_per_estimate": seconds}
+    per_pair = [
+        {
+            "noise": noise,
+            "runs": len(ls),
+            "loss_mean": float(np.mean(ls)),
+            "loss_std": float(np.std(ls)),
+        }
+        for noise, ls in zip(out["all"]["within_per_pair"], losses, strict=True)
+    ]
+    return {"groups": out, "per_pair": per_pair, "seconds_per_estimate": seconds}
+
+
+def scene_table(result: dict) -> str:
+    """Per scene: its pairs, their runs' mean loss and loss spread (std over each
+    pair's runs, averaged), the mean noise ``tr Sigma_p`` of all trained parameters
+    and the scene's share of the summed noise."""
+    scenes: dict[str, list[dict]] = {}
+    for name, row in zip(result["pairs"], result["per_pair"], strict=True):
+        scenes.setdefault(name.rsplit("/", 1)[0], []).append(row)
+    total = sum(r["noise"] for r in result["per_pair"])
+    lines = [
+        "| scene | pairs | mean loss | loss std over runs | noise tr Sigma_p "
+        "| share of the noise |",
+        "|---|---|---|---|---|---|",
+    ]
+    for scene, rows in scenes.items():
+        noise = [r["noise"] for r in rows]
+        share = sum(noise) / total if total > 0 else float("nan")
+        lines.append(
+            f"| {scene} | {len(rows)} | {np.mean([r['loss_mean'] for r in rows]):.2f} "
+            f"| {np.mean([r['loss_std'] for r in rows]):.2f} | {np.mean(noise):.3g} "
+            f"| {share:.2f} |"
+        )
+    return "\n".join(lines)
 
 
 def _group_sizes(model) -> dict[str, torch.Tensor]:
@@ -205,7 +244,7 @@ def main(cfg: DiagnoseConfig) -> Path:
         result["config"] = {"preset": cfg.config, "overrides": list(cfg.overrides)}
         result["pairs"] = [f"{p.scene}/{p.name}" for p in pairs]
         (out / "snr.json").write_text(json.dumps(result, indent=1))
-        table = snr_table(result)
+        table = snr_table(result) + "\n\n" + scene_table(result)
         (out / "snr.md").write_text(table + "\n")
         plot_snr(result, out / "snr.png", " ".join(cfg.overrides)[:150])
         print(table)

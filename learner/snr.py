@@ -135,7 +135,7 @@ class RunningSNR:
         return {f"{prefix}{g}": v for g, v in self.ratios().items()}
 
 
-def snr_from_samples(samples: Iterable[Iterable[np.ndarray]]) -> dict[str, float]:
+def snr_from_samples(samples: Iterable[Iterable[np.ndarray]]) -> dict:
     """The ratio of one pair's one-step estimate from ``K >= 2`` independent
     estimates on each of ``P >= 2`` pairs (``samples[p][k]``: flat vectors of one
     group).
@@ -146,6 +146,7 @@ def snr_from_samples(samples: Iterable[Iterable[np.ndarray]]) -> dict[str, float
     ``= signal / (within + between)`` and ``snr_within = signal / within`` (the
     ratio if every step saw the same pair), and ``z3``: the share of coordinates
     whose mean is more than 3 standard errors from 0 (0.0027 by chance).
+    ``within_per_pair`` lists each pair's ``tr Sigma_p``: which pairs the noise is.
     """
     per_pair = [np.stack([np.asarray(g, np.float64) for g in s]) for s in samples]
     P = len(per_pair)
@@ -154,7 +155,8 @@ def snr_from_samples(samples: Iterable[Iterable[np.ndarray]]) -> dict[str, float
         raise ValueError("need K >= 2 estimates on each of P >= 2 pairs, K the same")
     K = Ks.pop()
     means = np.stack([s.mean(axis=0) for s in per_pair])  # (P, D)
-    within = float(np.mean([s.var(axis=0, ddof=1).sum() for s in per_pair]))
+    within_per_pair = [float(s.var(axis=0, ddof=1).sum()) for s in per_pair]
+    within = float(np.mean(within_per_pair))
     mu = means.mean(axis=0)  # (D,)
     spread = float(means.var(axis=0, ddof=1).sum())  # tr Var(pair means)
     signal = float(mu @ mu) - spread / P
@@ -174,4 +176,5 @@ def snr_from_samples(samples: Iterable[Iterable[np.ndarray]]) -> dict[str, float
         "z3": z3,
         "pairs": P,
         "estimates_per_pair": K,
+        "within_per_pair": within_per_pair,
     }
