@@ -15,7 +15,7 @@ import torch
 
 from common.config import Config, load_config, with_overrides
 from common.data import build_dataset
-from common.detection import detect
+from common.detection import detect, image_to_tensor
 from common.models.ngransac import load_ngransac
 from common.models.registry import build_backbone
 from learner import train
@@ -93,9 +93,8 @@ def _test_candidates(model, image: np.ndarray) -> torch.Tensor:
 def _keypoint_logits(model, image: np.ndarray) -> torch.Tensor:
     """The training distribution's per-pixel log-scores ``(1, H, W)``, computed
     here from the image rather than by the learner."""
-    x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
     with torch.no_grad():
-        score, _ = model(x)
+        score, _ = model(image_to_tensor(image))
         return model.keypoint_logits(score, image.shape[:2])
 
 
