@@ -104,6 +104,13 @@ class SamplingConfig:
     """Matches drawn per sample, as a fraction of the mutual-nearest-neighbour list."""
     baseline: str = "mean"
     """REINFORCE baseline: ``mean`` of the pair's runs (the paper's) or ``loo``."""
+    advantage_std_floor: float | None = None
+    """Off (null, the paper's) or a floor in loss units (degrees): each pair's
+    advantages are divided by the spread (standard deviation) of its runs' losses
+    plus this floor, so that a pair whose runs scatter by tens of degrees (an
+    unsolvable one) weighs as much as a solved one instead of ~100x more in the
+    gradient's noise. It changes the objective to a per-pair weighted loss; the
+    floor bounds the weight of pairs whose runs all agree."""
     candidates: str = "image"
     """Pixels key points are drawn from: ``image``, all of them (the paper's), or
     ``test``, only those the test procedure can select (its threshold, NMS and

@@ -326,7 +326,12 @@ class Learner:
             ).view(nX, nM)
             logp_hyps = self._hypothesis_log_probs(s, runs)
             total = total + reinforce_surrogate(
-                losses, s.logp_kpts, s.logp_matches, logp_hyps, sc.baseline
+                losses,
+                s.logp_kpts,
+                s.logp_matches,
+                logp_hyps,
+                sc.baseline,
+                sc.advantage_std_floor,
             )
         if total.requires_grad:
             total.backward()

@@ -16,6 +16,11 @@ Baselines (``SamplingConfig.baseline``):
   the runs with other key-point samples, the match term the mean of the other match
   samples of the same key-point sample (a baseline may depend on X there, since the
   match score has zero mean given X).
+
+``SamplingConfig.advantage_std_floor`` divides a pair's advantages by the spread of
+its runs' losses plus the floor. The spread is that of all the pair's runs, so it is
+the same whatever order the losses are in: the shuffled-loss control (which permutes
+the losses within a micro-batch, one pair by default) gets updates of the same size.
 """
 
 from __future__ import annotations
@@ -53,6 +58,7 @@ def reinforce_surrogate(
     logp_matches: torch.Tensor,
     logp_hyps: torch.Tensor | None = None,
     baseline: str = "mean",
+    std_floor: float | None = None,
 ) -> torch.Tensor:
     """Surrogates whose gradients are per-pair REINFORCE estimates (mean over runs).
 
@@ -63,6 +69,8 @@ def reinforce_surrogate(
         logp_hyps: optional ``(..., n_X, n_M)`` NG-RANSAC ``log P(H)`` of each run's
             hypothesis pool (uses the key-point baseline, the mean for ``mean``).
         baseline: ``mean`` or ``loo``.
+        std_floor: when set, the advantages are divided by ``std + std_floor``, the
+            standard deviation (population form) of the pair's ``n_X * n_M`` losses.
 
     Returns:
         ``(...)``: one surrogate per pair.
@@ -72,6 +80,12 @@ def reinforce_surrogate(
     # Advantages are constants: the baseline must not be differentiated.
     adv_kpts = losses - b_kpts
     adv_matches = losses - b_matches
+    if std_floor is not None:
+        # A per-pair weight, not a baseline: computed from the constants, it adds
+        # no gradient of its own; it only rescales the pair's estimate.
+        spread = losses.flatten(-2).std(dim=-1, correction=0) + std_floor  # (...)
+        scale = spread[..., None, None]  # (..., 1, 1)
+        adv_kpts, adv_matches = adv_kpts / scale, adv_matches / scale
     surrogate = adv_kpts * logp_kpts.unsqueeze(-1) + adv_matches * logp_matches
     if logp_hyps is not None:
         surrogate = surrogate + adv_kpts * logp_hyps

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
+import torch
 
 from common.config import Config, with_overrides
 from common.data import build_dataset
 from common.models.registry import build_backbone
+from common.types import RolloutResult
 from learner.learner import Learner
 from learner.step import PairStream, train_step
 from rollout.pool import InProcessPool
@@ -101,3 +104,48 @@ def test_ngransac_side_information_ignores_repeated_keypoints():
             expected = dist[a, b] / dist[a][~near].min()
             assert ratio[j] == pytest.approx(float(expected), rel=1e-5), (x, j)
     assert repeated > 5  # the draws did put several key points in one window
+
+
+def test_advantage_std_floor_reaches_the_gradient():
+    """sampling.advantage_std_floor: the learner's gradient for one pair is the
+    plain one divided by the spread of the pair's losses + the floor (the same
+    draws, the same model, losses chosen here)."""
+    floor = 2.0
+    plain_cfg = _config()
+    floor_cfg = with_overrides(plain_cfg, sampling=dict(advantage_std_floor=floor))
+    model, _ = build_backbone(plain_cfg.model)
+    plain, floored = Learner(plain_cfg, model, "cpu"), Learner(floor_cfg, model, "cpu")
+    pair = build_dataset(plain_cfg.data, "train")[0]
+    samples, tasks = plain.sample([pair], [0], graph=False)
+    losses = np.linspace(1.0, 17.0, len(tasks))
+    results = [
+        RolloutResult(
+            t.pair_id,
+            t.run_id,
+            float(v),
+            0.0,
+            0.0,
+            False,
+            "",
+            0,
+            np.zeros(0, bool),
+            0.0,
+            0,
+        )
+        for t, v in zip(tasks, losses, strict=True)
+    ]
+    grads = []
+    for learner in (plain, floored):
+        learner.zero_grad()
+        learner.backward(samples, results)
+        grads.append(
+            torch.cat(
+                [p.grad.flatten() for p in model.parameters() if p.grad is not None]
+            )
+        )
+    spread = losses.std() + floor
+    assert grads[0].abs().max() > 0
+    expected = grads[0] / spread
+    # float32 sums over the network: compare against the largest component
+    err = (grads[1] - expected).abs().max() / expected.abs().max()
+    assert err < 1e-4

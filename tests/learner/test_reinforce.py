@@ -160,3 +160,41 @@ def test_baselines_by_hand():
     assert b_m[1, 2].item() == pytest.approx(4.5)
     with pytest.raises(ValueError, match="loo"):
         baselines(losses, "median")
+
+
+def test_std_floor_by_hand():
+    """losses 0, 2, 4, 6: mean 3, population std sqrt(5); floor 1 divides every
+    advantage by 1 + sqrt(5). With the mean baseline and n = 4 runs the gradient on
+    log P(X = x) is sum_m (L - 3) / 4 / (1 + sqrt 5): (-1, +1) / 3.236."""
+    losses = torch.tensor([[0.0, 2.0], [4.0, 6.0]])
+    logp_k = torch.zeros(2, requires_grad=True)
+    logp_m = torch.zeros(2, 2, requires_grad=True)
+    s = reinforce_surrogate(losses, logp_k, logp_m, baseline="mean", std_floor=1.0)
+    g_k, g_m = torch.autograd.grad(s, (logp_k, logp_m))
+    scale = 1.0 + 5.0**0.5
+    assert g_k.tolist() == pytest.approx([-1.0 / scale, 1.0 / scale])
+    expected_m = [[-3 / 4 / scale, -1 / 4 / scale], [1 / 4 / scale, 3 / 4 / scale]]
+    assert g_m.tolist() == [pytest.approx(row) for row in expected_m]
+
+
+def test_std_floor_scales_each_pair_by_its_own_spread():
+    """Two pairs, batched: each one's estimate is the unnormalised one divided by
+    its own spread + floor, whatever order its losses are in (so the shuffled-loss
+    control, which permutes them within a pair, gets updates of the same size)."""
+    g = torch.Generator().manual_seed(3)
+    losses = torch.stack(
+        [torch.rand(NX, NM, generator=g), 30 * torch.rand(NX, NM, generator=g)]
+    )
+    logp_k = torch.randn(2, NX, generator=g)
+    logp_m = torch.randn(2, NX, NM, generator=g)
+    plain = reinforce_surrogate(losses, logp_k, logp_m, baseline="loo")
+    floored = reinforce_surrogate(losses, logp_k, logp_m, baseline="loo", std_floor=0.5)
+    for p in range(2):
+        spread = float(losses[p].flatten().std(correction=0)) + 0.5
+        assert floored[p].item() == pytest.approx(plain[p].item() / spread, rel=1e-5)
+        perm = losses[p].flatten()[torch.randperm(NX * NM, generator=g)].view(NX, NM)
+        shuffled = reinforce_surrogate(
+            perm, logp_k[p], logp_m[p], baseline="loo", std_floor=0.5
+        )
+        unscaled = reinforce_surrogate(perm, logp_k[p], logp_m[p], baseline="loo")
+        assert shuffled.item() == pytest.approx(unscaled.item() / spread, rel=1e-5)
