@@ -111,6 +111,13 @@ class SamplingConfig:
     unsolvable one) weighs as much as a solved one instead of ~100x more in the
     gradient's noise. It changes the objective to a per-pair weighted loss; the
     floor bounds the weight of pairs whose runs all agree."""
+    freeze_spread: bool = False
+    """Hold each image's spread of key-point log-scores out of the gradient (the
+    values, so the draws, are unchanged; ``common.sampling.keypoint_log_density``).
+    Without it the reward can be earned by sharpening the whole distribution, which
+    brings the draws closer to the test's top-k without changing which points the
+    top-k holds (run J: the log-density's spread on its training images rose 8.5 %
+    against its control, and its held-out test selection did not move)."""
     candidates: str = "image"
     """Pixels key points are drawn from: ``image``, all of them (the paper's), or
     ``test``, only those the test procedure can select (its threshold, NMS and

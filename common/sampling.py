@@ -19,7 +19,9 @@ import torch
 
 
 def keypoint_log_density(
-    logits: torch.Tensor, support: torch.Tensor | None = None
+    logits: torch.Tensor,
+    support: torch.Tensor | None = None,
+    freeze_spread: bool = False,
 ) -> torch.Tensor:
     """Normalise per-pixel log-scores over the image: ``log P(x) = L(x) - lse(L)``.
 
@@ -29,16 +31,42 @@ def keypoint_log_density(
             density is renormalised over them (``-inf`` elsewhere). An image with
             an empty support keeps all its pixels, so its log-probabilities stay
             finite.
+        freeze_spread: the same values, but the gradient with respect to
+            ``logits`` loses its component along the image's own standardised
+            logits (and the constant): ``L`` enters as ``mu + (L - mu) s' / s``
+            with ``s`` the standard deviation over the support and ``s'`` the same
+            number held constant, whose Jacobian is the projector
+            ``I - 11'/n - zz'/n`` (``z = (L - mu) / s``). Sharpening the whole
+            distribution (a larger ``s``) brings the draws closer to the top-k, a
+            gain the test procedure's top-k cannot see; frozen, the gradient can
+            only change how the candidates rank.
 
     Returns:
         ``(B, H * W)`` log-probabilities of single pixels.
     """
     flat = logits.flatten(1)  # (B, H * W)
+    keep = None
     if support is not None:
         keep = support.flatten(1)  # (B, H * W)
         keep = keep | ~keep.any(dim=1, keepdim=True)
+    if freeze_spread:
+        flat = _frozen_spread(flat, keep)
+    if keep is not None:
         flat = flat.masked_fill(~keep, float("-inf"))
     return flat - torch.logsumexp(flat, dim=1, keepdim=True)
+
+
+def _frozen_spread(flat: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
+    """``flat`` ``(B, P)``, its spread over ``keep`` held out of the gradient."""
+    w = torch.ones_like(flat) if keep is None else keep.to(flat.dtype)
+    n = w.sum(dim=1, keepdim=True)  # (B, 1)
+    # Off-support pixels are masked afterwards; zero them so they cannot make NaNs.
+    x = flat * w
+    mu = x.sum(dim=1, keepdim=True) / n
+    var = (((flat - mu) * w) ** 2).sum(dim=1, keepdim=True) / n
+    # The clamp keeps a constant map (s = 0) finite; its gradient is then unscaled.
+    s = var.clamp_min(1e-12).sqrt()
+    return mu.detach() + (flat - mu) * (s.detach() / s)
 
 
 def keypoint_log_prob(

@@ -175,7 +175,10 @@ class Learner:
             with torch.no_grad():
                 det = self.model.detection_scores(score, size)  # (1, H, W)
                 support = candidate_mask(det, self.model.test_threshold)
-        return sampling.keypoint_log_density(logits, support), desc_map, support
+        log_density = sampling.keypoint_log_density(
+            logits, support, self.config.sampling.freeze_spread
+        )
+        return log_density, desc_map, support
 
     def _describe(
         self, desc_map: torch.Tensor, idx: torch.Tensor, width: int

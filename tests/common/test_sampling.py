@@ -62,6 +62,56 @@ def test_keypoint_draws_keep_to_the_support_renormalised():
     torch.testing.assert_close(empty, sampling.keypoint_log_density(logits))
 
 
+def _frozen_and_plain_gradients(logits, support, weights):
+    """Gradients of ``sum(weights * log P)`` over the support, both ways."""
+    out = []
+    for freeze in (False, True):
+        x = logits.clone().requires_grad_(True)
+        ld = sampling.keypoint_log_density(x, support, freeze)
+        kept = ld.masked_fill(~support.flatten(1), 0.0)
+        (grad,) = torch.autograd.grad((weights.flatten(1) * kept).sum(), x)
+        out.append((ld.detach(), grad))
+    return out
+
+
+def test_freeze_spread_keeps_the_values_and_projects_the_gradient():
+    """Same log-densities; the gradient is the plain one with its components along
+    the constant and along the standardised logits z removed over the support,
+    computed here by explicit projection (z'z = n with the population std)."""
+    g = torch.Generator().manual_seed(5)
+    logits = 3.0 * torch.randn(2, 5, 7, generator=g)
+    support = torch.rand(2, 5, 7, generator=g) < 0.6
+    weights = torch.randn(2, 5, 7, generator=g)
+    (plain, g_plain), (frozen, g_frozen) = _frozen_and_plain_gradients(
+        logits, support, weights
+    )
+    assert torch.allclose(plain, frozen, atol=1e-6)
+    for b in range(2):
+        keep = support[b].flatten()
+        gp, gf = g_plain[b].flatten()[keep], g_frozen[b].flatten()[keep]
+        v = logits[b].flatten()[keep]
+        n = len(v)
+        z = (v - v.mean()) / v.std(correction=0)
+        expected = gp - gp.mean() - z * (z @ gp) / n
+        assert torch.allclose(gf, expected, atol=1e-5)
+        assert not torch.allclose(gf, gp, atol=1e-3)
+        # Off the support nothing flows, as without the freeze.
+        assert g_frozen[b].flatten()[~keep].abs().max() == 0
+
+
+def test_freeze_spread_leaves_no_gradient_along_sharpening():
+    """d/da of any function of log P(a L) at a = 1 is zero when frozen; not when
+    plain (the whole image as support)."""
+    g = torch.Generator().manual_seed(6)
+    logits = torch.randn(1, 4, 6, generator=g)
+    target = torch.randn(1, 24, generator=g)
+    for freeze, vanishes in ((True, True), (False, False)):
+        a = torch.ones((), requires_grad=True)
+        ld = sampling.keypoint_log_density(a * logits, None, freeze)
+        (da,) = torch.autograd.grad((target * ld).sum(), a)
+        assert (abs(float(da)) < 1e-5) == vanishes
+
+
 def test_keypoint_log_prob_is_sum_over_draws():
     log_density = torch.log_softmax(torch.randn(1, 10), dim=1)
     idx = torch.tensor([[[3, 3, 7, 0]]])

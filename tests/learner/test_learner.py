@@ -149,3 +149,44 @@ def test_advantage_std_floor_reaches_the_gradient():
     # float32 sums over the network: compare against the largest component
     err = (grads[1] - expected).abs().max() / expected.abs().max()
     assert err < 1e-4
+
+
+def test_freeze_spread_keeps_the_draws_and_changes_the_gradient():
+    """sampling.freeze_spread reaches the learner: the same draws with the same
+    log-probabilities (the values are unchanged), a different key-point gradient."""
+    plain_cfg = _config()
+    frozen_cfg = with_overrides(plain_cfg, sampling=dict(freeze_spread=True))
+    model, _ = build_backbone(plain_cfg.model)
+    pair = build_dataset(plain_cfg.data, "train")[0]
+    grads, logps = [], []
+    for cfg in (plain_cfg, frozen_cfg):
+        learner = Learner(cfg, model, "cpu")
+        samples, tasks = learner.sample([pair], [0], graph=False)
+        rebuilt = learner.rebuild(samples[0])
+        logps.append(rebuilt.logp_kpts.detach())
+        results = [
+            RolloutResult(
+                t.pair_id,
+                t.run_id,
+                float(i % 5),
+                0.0,
+                0.0,
+                False,
+                "",
+                0,
+                np.zeros(0, bool),
+                0.0,
+                0,
+            )
+            for i, t in enumerate(tasks)
+        ]
+        learner.zero_grad()
+        learner.backward(samples, results)
+        grads.append(
+            torch.cat(
+                [p.grad.flatten() for p in model.parameters() if p.grad is not None]
+            )
+        )
+    assert torch.allclose(logps[0], logps[1], rtol=1e-5)
+    assert grads[0].abs().max() > 0
+    assert not torch.allclose(grads[0], grads[1], rtol=1e-3, atol=1e-9)
