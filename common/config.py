@@ -24,7 +24,7 @@ class ConfigError(ValueError):
 #: ``sampling.baseline``: the REINFORCE baselines (learner.reinforce).
 BASELINES = ("mean", "loo")
 #: ``sampling.candidates``: where key points are drawn (learner.Learner._forward).
-CANDIDATES = ("image", "test")
+CANDIDATES = ("image", "test", "rank")
 #: ``wandb.mode``.
 WANDB_MODES = ("online", "offline", "disabled", "auto")
 
@@ -119,12 +119,20 @@ class SamplingConfig:
     top-k holds (run J: the log-density's spread on its training images rose 8.5 %
     against its control, and its held-out test selection did not move)."""
     candidates: str = "image"
-    """Pixels key points are drawn from: ``image``, all of them (the paper's), or
+    """Pixels key points are drawn from: ``image``, all of them (the paper's),
     ``test``, only those the test procedure can select (its threshold, NMS and
-    border, no top-k), the density renormalised over them. With ``image`` most of
+    border, no top-k), the density renormalised over them, or ``rank``, the
+    strongest ``num_candidates`` NMS maxima. With ``image`` most of
     the mass lies on pixels the test never keeps (XFeat at 640 px: the NMS'd top
     2000 hold a quarter of it), so the reward can improve the draws without
     changing what the test selects."""
+    num_candidates: int = 3000
+    """``candidates=rank``: the support is the strongest this many NMS maxima
+    (border removed, no threshold). Unlike ``test``'s threshold it depends on the
+    scores' order alone, so a drift of their absolute level, which nothing in
+    the objective holds, cannot grow the support under the draws (run M: +20 %
+    candidates on the held-out images within 90 steps, the draws' share in the
+    top 2000 down 3 points against the control)."""
 
 
 @dataclass(frozen=True)

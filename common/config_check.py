@@ -50,6 +50,7 @@ def config_problems(config: Config) -> list[str]:
         "sampling.num_keypoints": s.num_keypoints,
         "sampling.keypoint_samples": s.keypoint_samples,
         "sampling.match_samples": s.match_samples,
+        "sampling.num_candidates": s.num_candidates,
         "estimator.max_iterations": e.max_iterations,
         "estimator.hypotheses": e.hypotheses,
         "train.iterations": t.iterations,

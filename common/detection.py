@@ -69,6 +69,17 @@ def candidate_mask(
     return keep
 
 
+def strongest_mask(scores: torch.Tensor, keep: torch.Tensor, k: int) -> torch.Tensor:
+    """``(B, H, W)`` bool: the ``k`` highest ``scores`` among the pixels of ``keep``
+    per image (all of them where ``keep`` holds fewer). A function of the scores'
+    order alone, so it does not move when they are shifted or scaled."""
+    flat = scores.flatten(1).masked_fill(~keep.flatten(1), float("-inf"))  # (B, P)
+    k = min(k, flat.shape[1])
+    idx = flat.topk(k, dim=1).indices  # (B, k)
+    out = torch.zeros_like(flat, dtype=torch.bool).scatter_(1, idx, True)
+    return (out & keep.flatten(1)).view_as(keep)
+
+
 def select_keypoints(
     scores: torch.Tensor,
     threshold: float | None,

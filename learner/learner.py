@@ -16,7 +16,7 @@ import torch
 
 from common import sampling
 from common.config import Config
-from common.detection import candidate_mask, image_to_tensor
+from common.detection import candidate_mask, image_to_tensor, strongest_mask
 from common.geometry import normalize_points
 from common.guided_ransac import hypothesis_pool_log_prob
 from common.models.base import FeatureNet
@@ -161,8 +161,9 @@ class Learner:
         """Per-pixel key-point log-density ``(1, H * W)``, descriptor map and the
         support ``(1, H, W)`` it is normalised over (None: the whole image).
 
-        With ``sampling.candidates=test`` and no ``support`` given, the support is
-        the test procedure's candidates under these weights. It is a step function
+        With ``sampling.candidates=test`` (``rank``) and no ``support`` given, the
+        support is the test procedure's candidates (the strongest
+        ``num_candidates`` NMS maxima) under these weights. It is a step function
         of the weights, held fixed: the gradient is that of the draws' probability
         given the candidate set.
         """
@@ -171,13 +172,16 @@ class Learner:
         self.timings["forward"] += self._clock() - t0
         size = image.shape[:2]
         logits = self.model.keypoint_logits(score, size)  # (1, H, W)
-        if support is None and self.config.sampling.candidates == "test":
+        sc = self.config.sampling
+        if support is None and sc.candidates in ("test", "rank"):
             with torch.no_grad():
                 det = self.model.detection_scores(score, size)  # (1, H, W)
-                support = candidate_mask(det, self.model.test_threshold)
-        log_density = sampling.keypoint_log_density(
-            logits, support, self.config.sampling.freeze_spread
-        )
+                if sc.candidates == "test":
+                    support = candidate_mask(det, self.model.test_threshold)
+                else:
+                    maxima = candidate_mask(det, None)
+                    support = strongest_mask(det, maxima, sc.num_candidates)
+        log_density = sampling.keypoint_log_density(logits, support, sc.freeze_spread)
         return log_density, desc_map, support
 
     def _describe(

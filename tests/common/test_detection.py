@@ -15,6 +15,7 @@ from common.detection import (
     match_detections,
     nms_mask,
     select_keypoints,
+    strongest_mask,
 )
 from common.models.disk import load_disk
 from common.models.superpoint import SuperPoint
@@ -162,3 +163,21 @@ def test_superpoint_threshold_is_applied():
     assert det.desc.shape == (len(det), 256)
     none = detect(model, image, threshold=1.0)  # no softmax score reaches 1
     assert len(none) == 0 and none.desc.shape[0] == 0
+
+
+def test_strongest_mask_is_the_top_k_of_the_kept_pixels_by_order_alone():
+    """Against a sort of each image's kept scores; unchanged under a shift and a
+    positive scale; all kept pixels where fewer than k are kept."""
+    g = torch.Generator().manual_seed(2)
+    scores = torch.rand(2, 6, 9, generator=g)
+    keep = torch.rand(2, 6, 9, generator=g) < 0.5
+    keep[1] = False
+    keep[1, 0, :3] = True  # 3 kept pixels, k = 10
+    mask = strongest_mask(scores, keep, 10)
+    kept = scores[0][keep[0]]
+    tenth = kept.sort(descending=True).values[9]
+    assert torch.equal(mask[0], keep[0] & (scores[0] >= tenth))
+    assert int(mask[0].sum()) == 10
+    assert torch.equal(mask[1], keep[1])
+    moved = strongest_mask(3.0 * scores - 7.0, keep, 10)
+    assert torch.equal(moved, mask)

@@ -190,3 +190,17 @@ def test_freeze_spread_keeps_the_draws_and_changes_the_gradient():
     assert torch.allclose(logps[0], logps[1], rtol=1e-5)
     assert grads[0].abs().max() > 0
     assert not torch.allclose(grads[0], grads[1], rtol=1e-3, atol=1e-9)
+
+
+def test_rank_candidates_are_the_strongest_nms_maxima():
+    """sampling.candidates=rank: the support holds num_candidates pixels and every
+    draw lies in it (its invariance to the scores' level: test_detection)."""
+    cfg = with_overrides(_config(), sampling=dict(candidates="rank", num_candidates=50))
+    model, _ = build_backbone(cfg.model)
+    learner = Learner(cfg, model, "cpu")
+    pair = build_dataset(cfg.data, "train")[0]
+    samples, _ = learner.sample([pair], [0], graph=False)
+    support = samples[0].replay.support[0]
+    assert int(support.sum()) == 50
+    idx = samples[0].replay.kpt_idx[0]
+    assert bool(support.flatten()[idx.flatten()].all())
