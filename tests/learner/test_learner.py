@@ -106,19 +106,9 @@ def test_ngransac_side_information_ignores_repeated_keypoints():
     assert repeated > 5  # the draws did put several key points in one window
 
 
-def test_advantage_std_floor_reaches_the_gradient():
-    """sampling.advantage_std_floor: the learner's gradient for one pair is the
-    plain one divided by the spread of the pair's losses + the floor (the same
-    draws, the same model, losses chosen here)."""
-    floor = 2.0
-    plain_cfg = _config()
-    floor_cfg = with_overrides(plain_cfg, sampling=dict(advantage_std_floor=floor))
-    model, _ = build_backbone(plain_cfg.model)
-    plain, floored = Learner(plain_cfg, model, "cpu"), Learner(floor_cfg, model, "cpu")
-    pair = build_dataset(plain_cfg.data, "train")[0]
-    samples, tasks = plain.sample([pair], [0], graph=False)
-    losses = np.linspace(1.0, 17.0, len(tasks))
-    results = [
+def _results(tasks, losses) -> list[RolloutResult]:
+    """Black-box results of ``tasks`` with the given losses (a successful run)."""
+    return [
         RolloutResult(
             t.pair_id,
             t.run_id,
@@ -134,15 +124,30 @@ def test_advantage_std_floor_reaches_the_gradient():
         )
         for t, v in zip(tasks, losses, strict=True)
     ]
-    grads = []
-    for learner in (plain, floored):
-        learner.zero_grad()
-        learner.backward(samples, results)
-        grads.append(
-            torch.cat(
-                [p.grad.flatten() for p in model.parameters() if p.grad is not None]
-            )
-        )
+
+
+def _gradient(learner, samples, results) -> torch.Tensor:
+    """The learner's whole gradient for ``samples``, flattened."""
+    learner.zero_grad()
+    learner.backward(samples, results)
+    params = learner.model.parameters()
+    return torch.cat([p.grad.flatten() for p in params if p.grad is not None])
+
+
+def test_advantage_std_floor_reaches_the_gradient():
+    """sampling.advantage_std_floor: the learner's gradient for one pair is the
+    plain one divided by the spread of the pair's losses + the floor (the same
+    draws, the same model, losses chosen here)."""
+    floor = 2.0
+    plain_cfg = _config()
+    floor_cfg = with_overrides(plain_cfg, sampling=dict(advantage_std_floor=floor))
+    model, _ = build_backbone(plain_cfg.model)
+    plain, floored = Learner(plain_cfg, model, "cpu"), Learner(floor_cfg, model, "cpu")
+    pair = build_dataset(plain_cfg.data, "train")[0]
+    samples, tasks = plain.sample([pair], [0], graph=False)
+    losses = np.linspace(1.0, 17.0, len(tasks))
+    results = _results(tasks, losses)
+    grads = [_gradient(learner, samples, results) for learner in (plain, floored)]
     spread = losses.std() + floor
     assert grads[0].abs().max() > 0
     expected = grads[0] / spread
@@ -164,29 +169,8 @@ def test_freeze_spread_keeps_the_draws_and_changes_the_gradient():
         samples, tasks = learner.sample([pair], [0], graph=False)
         rebuilt = learner.rebuild(samples[0])
         logps.append(rebuilt.logp_kpts.detach())
-        results = [
-            RolloutResult(
-                t.pair_id,
-                t.run_id,
-                float(i % 5),
-                0.0,
-                0.0,
-                False,
-                "",
-                0,
-                np.zeros(0, bool),
-                0.0,
-                0,
-            )
-            for i, t in enumerate(tasks)
-        ]
-        learner.zero_grad()
-        learner.backward(samples, results)
-        grads.append(
-            torch.cat(
-                [p.grad.flatten() for p in model.parameters() if p.grad is not None]
-            )
-        )
+        results = _results(tasks, [i % 5 for i in range(len(tasks))])
+        grads.append(_gradient(learner, samples, results))
     assert torch.allclose(logps[0], logps[1], rtol=1e-5)
     assert grads[0].abs().max() > 0
     assert not torch.allclose(grads[0], grads[1], rtol=1e-3, atol=1e-9)
