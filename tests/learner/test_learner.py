@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -13,6 +15,7 @@ from common.types import RolloutResult
 from learner.learner import Learner
 from learner.step import PairStream, train_step
 from rollout.pool import InProcessPool
+from tests.helpers.scenes import result
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -109,19 +112,7 @@ def test_ngransac_side_information_ignores_repeated_keypoints():
 def _results(tasks, losses) -> list[RolloutResult]:
     """Black-box results of ``tasks`` with the given losses (a successful run)."""
     return [
-        RolloutResult(
-            t.pair_id,
-            t.run_id,
-            float(v),
-            0.0,
-            0.0,
-            False,
-            "",
-            0,
-            np.zeros(0, bool),
-            0.0,
-            0,
-        )
+        dataclasses.replace(result(float(v), 0.0), pair_id=t.pair_id, run_id=t.run_id)
         for t, v in zip(tasks, losses, strict=True)
     ]
 
