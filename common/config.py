@@ -118,6 +118,15 @@ class SamplingConfig:
     brings the draws closer to the test's top-k without changing which points the
     top-k holds (run J: the log-density's spread on its training images rose 8.5 %
     against its control, and its held-out test selection did not move)."""
+    spread: float | None = None
+    """Fix each image's spread of key-point log-scores at this standard deviation
+    over the support (``spread * (L - mu) / s``; a temperature on the standardised
+    scores). Unlike ``freeze_spread``, which holds the spread to first order on
+    the step's own images, no update can then sharpen the density on any image
+    (run O, with the freeze: +7.5 % spread on its training images against its
+    control), so a lower loss can only come from how the candidates rank, which
+    is what the test's top-k reads. Pretrained XFeat's spread over its test
+    candidates: about 1.3 on the training scenes. Null: the scores as they are."""
     candidates: str = "image"
     """Pixels key points are drawn from: ``image``, all of them (the paper's),
     ``test``, only those the test procedure can select (its threshold, NMS and

@@ -70,9 +70,12 @@ def config_problems(config: Config) -> list[str]:
     ]
     if d.pairs_per_scene is not None and d.pairs_per_scene < 1:
         out.append(f"data.pairs_per_scene: at least 1 or null, got {d.pairs_per_scene}")
-    floor = s.advantage_std_floor
-    if floor is not None and not floor > 0:
-        out.append(f"sampling.advantage_std_floor: above 0 or null, got {floor}")
+    for key, value in (
+        ("sampling.advantage_std_floor", s.advantage_std_floor),
+        ("sampling.spread", s.spread),
+    ):
+        if value is not None and not value > 0:
+            out.append(f"{key}: above 0 or null, got {value}")
     if not 0 < s.match_fraction <= 1:
         out.append(f"sampling.match_fraction: in (0, 1], got {s.match_fraction}")
     if d.source != "synthetic" and d.path is None:

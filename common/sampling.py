@@ -22,6 +22,7 @@ def keypoint_log_density(
     logits: torch.Tensor,
     support: torch.Tensor | None = None,
     freeze_spread: bool = False,
+    spread: float | None = None,
 ) -> torch.Tensor:
     """Normalise per-pixel log-scores over the image: ``log P(x) = L(x) - lse(L)``.
 
@@ -40,6 +41,13 @@ def keypoint_log_density(
             distribution (a larger ``s``) brings the draws closer to the top-k, a
             gain the test procedure's top-k cannot see; frozen, the gradient can
             only change how the candidates rank.
+        spread: the log-scores standardised over the support, then scaled to this
+            standard deviation: ``spread * (L - mu) / s``. The density is then a
+            function of how the pixels rank and how far apart they lie relative
+            to the image's own spread, never of that spread, so no update can
+            sharpen or flatten it on any image (``freeze_spread`` holds it only
+            to first order on the images of the step). None: the scores as
+            they are.
 
     Returns:
         ``(B, H * W)`` log-probabilities of single pixels.
@@ -49,24 +57,38 @@ def keypoint_log_density(
     if support is not None:
         keep = support.flatten(1)  # (B, H * W)
         keep = keep | ~keep.any(dim=1, keepdim=True)
-    if freeze_spread:
+    if spread is not None:
+        flat = spread * _standardised(flat, keep)
+    elif freeze_spread:
         flat = _frozen_spread(flat, keep)
     if keep is not None:
         flat = flat.masked_fill(~keep, float("-inf"))
     return flat - torch.logsumexp(flat, dim=1, keepdim=True)
 
 
-def _frozen_spread(flat: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
-    """``flat`` ``(B, P)``, its spread over ``keep`` held out of the gradient."""
+def _moments(
+    flat: torch.Tensor, keep: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and population standard deviation ``(B, 1)`` of ``flat`` over ``keep``."""
     w = torch.ones_like(flat) if keep is None else keep.to(flat.dtype)
     n = w.sum(dim=1, keepdim=True)  # (B, 1)
     # Off-support pixels are masked afterwards; zero them so they cannot make NaNs.
-    x = flat * w
-    mu = x.sum(dim=1, keepdim=True) / n
+    mu = (flat * w).sum(dim=1, keepdim=True) / n
     var = (((flat - mu) * w) ** 2).sum(dim=1, keepdim=True) / n
     # The clamp keeps a constant map (s = 0) finite; its gradient is then unscaled.
-    s = var.clamp_min(1e-12).sqrt()
+    return mu, var.clamp_min(1e-12).sqrt()
+
+
+def _frozen_spread(flat: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
+    """``flat`` ``(B, P)``, its spread over ``keep`` held out of the gradient."""
+    mu, s = _moments(flat, keep)
     return mu.detach() + (flat - mu) * (s.detach() / s)
+
+
+def _standardised(flat: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
+    """``flat`` ``(B, P)`` at mean 0 and standard deviation 1 over ``keep``."""
+    mu, s = _moments(flat, keep)
+    return (flat - mu) / s
 
 
 def keypoint_log_prob(

@@ -181,7 +181,9 @@ class Learner:
                 else:
                     maxima = candidate_mask(det, None)
                     support = strongest_mask(det, maxima, sc.num_candidates)
-        log_density = sampling.keypoint_log_density(logits, support, sc.freeze_spread)
+        log_density = sampling.keypoint_log_density(
+            logits, support, sc.freeze_spread, sc.spread
+        )
         return log_density, desc_map, support
 
     def _describe(

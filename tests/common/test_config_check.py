@@ -30,7 +30,9 @@ def test_every_problem_is_named_with_its_choices(tmp_path):
     bad = with_overrides(
         Config(),
         model=dict(backbone="vgg", weights=str(tmp_path / "none.pth")),
-        sampling=dict(baseline="median", match_fraction=0.0, advantage_std_floor=0),
+        sampling=dict(
+            baseline="median", match_fraction=0.0, advantage_std_floor=0, spread=-1
+        ),
         estimator=dict(name="magsac"),
         train=dict(max_staleness=2, workers=-1, device="gpu", batch_size=0),
         wandb=dict(mode="on"),
@@ -49,6 +51,7 @@ def test_every_problem_is_named_with_its_choices(tmp_path):
         "train.workers: must be at least 0, got -1",
         "data.pairs_per_scene: at least 1 or null, got 0",
         "sampling.advantage_std_floor: above 0 or null, got 0",
+        "sampling.spread: above 0 or null, got -1",
         "sampling.match_fraction: in (0, 1], got 0.0",
         "data.path: required for data.source=pairs",
         f"model.weights: {tmp_path / 'none.pth'} does not exist",

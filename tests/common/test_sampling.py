@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import math
 
+import numpy as np
 import pytest
 import torch
 from scipy.stats import chisquare
@@ -110,6 +111,39 @@ def test_freeze_spread_leaves_no_gradient_along_sharpening():
         ld = sampling.keypoint_log_density(a * logits, None, freeze)
         (da,) = torch.autograd.grad((target * ld).sum(), a)
         assert (abs(float(da)) < 1e-5) == vanishes
+
+
+def test_spread_fixes_the_standard_deviation_over_the_support():
+    """spread=T: over the support, log P is log_softmax(T z) with z the logits
+    standardised there (population std), computed here in numpy; the result is
+    the same for a L + b (a > 0), so no gradient flows along sharpening or
+    shifting, and off the support it is -inf."""
+    g = torch.Generator().manual_seed(7)
+    logits = 2.5 * torch.randn(2, 4, 6, generator=g)
+    support = torch.rand(2, 4, 6, generator=g) < 0.5
+    T = 0.7
+    ld = sampling.keypoint_log_density(logits, support, spread=T)
+    for b in range(2):
+        keep = support[b].flatten().numpy()
+        v = logits[b].flatten().numpy()[keep].astype(np.float64)
+        z = T * (v - v.mean()) / v.std()
+        expected = z - np.log(np.exp(z).sum())
+        np.testing.assert_allclose(ld[b].numpy()[keep], expected, atol=1e-5)
+        assert np.isneginf(ld[b].numpy()[~keep]).all()
+    scaled = sampling.keypoint_log_density(3.0 * logits - 1.5, support, spread=T)
+    torch.testing.assert_close(scaled, ld)
+    target = torch.randn(2, 24, generator=g).masked_fill(~support.flatten(1), 0.0)
+    a = torch.ones((), requires_grad=True)
+    c = torch.zeros((), requires_grad=True)
+    out = sampling.keypoint_log_density(a * logits + c, support, spread=T)
+    da, dc = torch.autograd.grad(
+        (target * out.masked_fill(out.isinf(), 0)).sum(), (a, c)
+    )
+    assert abs(float(da)) < 1e-5 and abs(float(dc)) < 1e-5
+    x = logits.clone().requires_grad_(True)
+    out = sampling.keypoint_log_density(x, support, spread=T)
+    (gx,) = torch.autograd.grad((target * out.masked_fill(out.isinf(), 0)).sum(), x)
+    assert gx.abs().max() > 1e-3  # the ranking still trains
 
 
 def test_keypoint_log_prob_is_sum_over_draws():

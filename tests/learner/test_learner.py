@@ -167,6 +167,30 @@ def test_freeze_spread_keeps_the_draws_and_changes_the_gradient():
     assert not torch.allclose(grads[0], grads[1], rtol=1e-3, atol=1e-9)
 
 
+def test_spread_sets_the_density_the_learner_draws_from():
+    """sampling.spread=T reaches the learner: over the same support, its
+    log-density is log_softmax(T z) of the plain learner's, standardised here."""
+    T = 0.6
+    plain_cfg = with_overrides(
+        _config(), sampling=dict(candidates="rank", num_candidates=80)
+    )
+    spread_cfg = with_overrides(plain_cfg, sampling=dict(spread=T))
+    model, _ = build_backbone(plain_cfg.model)
+    pair = build_dataset(plain_cfg.data, "train")[0]
+    plain, spread = Learner(plain_cfg, model, "cpu"), Learner(spread_cfg, model, "cpu")
+    with torch.no_grad():
+        ld_plain, _, support = plain._forward(pair.image0)
+        ld_spread, _, _ = spread._forward(pair.image0, support)
+    keep = support.flatten()
+    v = ld_plain[0, keep].double()
+    z = T * (v - v.mean()) / v.std(correction=0)
+    torch.testing.assert_close(
+        ld_spread[0, keep].double(), z.log_softmax(0), atol=1e-5, rtol=0
+    )
+    assert float(ld_spread[0, keep].std(correction=0)) == pytest.approx(T, rel=1e-4)
+    assert float(v.std(correction=0)) != pytest.approx(T, rel=0.05)
+
+
 def test_rank_candidates_are_the_strongest_nms_maxima():
     """sampling.candidates=rank: the support holds num_candidates pixels and every
     draw lies in it (its invariance to the scores' level: test_detection)."""
