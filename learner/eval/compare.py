@@ -4,7 +4,9 @@ on the same pairs, with a paired bootstrap interval over pairs.
 ``--a LABEL`` and ``--b LABEL`` name methods of one ``results.json`` (evaluated
 side by side, so each pair had the same estimator seed for both), or
 ``--a FILE:LABEL`` / ``--b FILE:LABEL`` of two files (then the seeds may differ:
-that is how RANSAC's own noise is measured, one network under two seeds).
+that is how RANSAC's own noise is measured, one network under two seeds), each
+repeated once per seed when the two networks were evaluated separately (the
+i-th ``--a`` and the i-th ``--b`` under one seed).
 ``--results`` given several times: repeated evaluations of the same pairs under
 different ``--seed``s; each resampled pair carries its errors from every file,
 so RANSAC's randomness, a large part of the interval on a few hundred pairs,
@@ -34,10 +36,12 @@ HELP = "paired bootstrap of the AUC difference of two evaluated methods"
 
 @dataclass(frozen=True)
 class CompareConfig:
-    a: str = ""
-    """Reference method: LABEL (of --results) or FILE:LABEL."""
-    b: str = ""
-    """Compared method: LABEL (of --results) or FILE:LABEL."""
+    a: tuple[str, ...] = ()
+    """Reference method: LABEL (of --results) or FILE:LABEL; FILE:LABEL repeated
+    for evaluations of the same pairs under different seeds, matched in order
+    with --b's (pooled per pair)."""
+    b: tuple[str, ...] = ()
+    """Compared method: LABEL (of --results) or FILE:LABEL, repeated as --a."""
     results: tuple[str, ...] = ()
     """results.json holding both methods (or give FILE:LABEL); repeat the flag for
     evaluations of the same pairs under different seeds (pooled per pair)."""
@@ -141,23 +145,45 @@ def markdown(result: dict, label_a: str, label_b: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(cfg: CompareConfig) -> Path:
-    """Run ``rfp compare``; returns the JSON path (the table beside it)."""
+def _runs(cfg: CompareConfig) -> tuple[list[Runs], list[Runs]]:
+    """Each method's evaluations, one per seed, in matching order."""
     if not cfg.a or not cfg.b:
         raise ValueError("a and b: both methods are needed (LABEL or FILE:LABEL)")
+    if len(cfg.a) > 1 or len(cfg.b) > 1:
+        specs = cfg.a + cfg.b
+        if (
+            cfg.results
+            or len(cfg.a) != len(cfg.b)
+            or any(".json:" not in s for s in specs)
+        ):
+            raise ValueError(
+                "a, b: repeated, each is FILE:LABEL, as many for --a as for --b "
+                f"(one per seed) and no --results (got --a {', '.join(cfg.a)}; "
+                f"--b {', '.join(cfg.b)})"
+            )
+        return (
+            [load_method(s, None)[1] for s in cfg.a],
+            [load_method(s, None)[1] for s in cfg.b],
+        )
     files = list(cfg.results) or [None]
-    if len(files) > 1 and ".json:" in cfg.a + cfg.b:
+    (a,), (b,) = cfg.a, cfg.b
+    if len(files) > 1 and ".json:" in a + b:
         raise ValueError(
             "results: several files (seeds) compare methods by LABEL only, "
-            f"not FILE:LABEL (got --a {cfg.a}, --b {cfg.b})"
+            f"not FILE:LABEL (got --a {a}, --b {b})"
         )
-    a = [load_method(cfg.a, f)[1] for f in files]
-    b = [load_method(cfg.b, f)[1] for f in files]
+    return [load_method(a, f)[1] for f in files], [load_method(b, f)[1] for f in files]
+
+
+def main(cfg: CompareConfig) -> Path:
+    """Run ``rfp compare``; returns the JSON path (the table beside it)."""
+    a, b = _runs(cfg)
     result = compare(a, b, cfg.resamples, cfg.seed)
     out = Path(cfg.output)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"a": cfg.a, "b": cfg.b, "scenes": result}, indent=1))
-    table = markdown(result, cfg.a, cfg.b)
+    label_a, label_b = cfg.a[0], cfg.b[0]
+    out.write_text(json.dumps({"a": label_a, "b": label_b, "scenes": result}, indent=1))
+    table = markdown(result, label_a, label_b)
     out.with_suffix(".md").write_text(table)
     print(table)
     return out
@@ -168,7 +194,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     flags.add_arguments(
         parser,
         CompareConfig,
-        repeat=("results",),
+        repeat=("results", "a", "b"),
         custom={
             "a": {"required": True, "metavar": "[FILE:]LABEL"},
             "b": {"required": True, "metavar": "[FILE:]LABEL"},

@@ -5,6 +5,7 @@ giving back its config's defaults when none is passed."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 from dataclasses import dataclass
 
@@ -127,6 +128,9 @@ def test_every_stage_takes_its_defaults_from_its_dataclass(name):
     argv = REQUIRED.get(name, [])
     got = from_namespace(cls, parser.parse_args(argv))
     given = {argv[i][2:].replace("-", "_"): argv[i + 1] for i in range(0, len(argv), 2)}
+    # A repeated flag given once is a one-item tuple.
+    tuples = {f.name for f in dataclasses.fields(cls) if f.default == ()}
+    given = {k: (v,) if k in tuples else v for k, v in given.items()}
     assert got == cls(**given)
 
 

@@ -122,3 +122,37 @@ def test_the_command_line_writes_the_json_and_the_table(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["compare", "--a", "xfeat"])
     assert "--b" in capsys.readouterr().err
+
+
+def test_separately_evaluated_methods_pool_their_seeds(tmp_path, capsys):
+    """--a FILE:LABEL and --b FILE:LABEL repeated once per seed (each network in
+    its own files) give the same difference as the pooled AUCs computed here;
+    unequal counts, a bare label or --results beside them are refused."""
+    from learner.cli import main
+
+    names = ["p", "q", "r"]
+    errors_a = ([1.0, 30.0, 4.0], [3.0, 180.0, 6.0])
+    errors_b = ([0.5, 8.0, 4.0], [2.0, 12.0, 9.0])
+    flags = []
+    for tag, runs in (("a", errors_a), ("b", errors_b)):
+        for seed, errors in enumerate(runs):
+            path = tmp_path / f"{tag}{seed}.json"
+            methods = {"xfeat": {"pairs": {"s": _records(errors, names)}}}
+            path.write_text(json.dumps({"methods": methods}))
+            flags += [f"--{tag}", f"{path}:xfeat"]
+    out = tmp_path / "c.json"
+    main(["compare", *flags, "--resamples", "50", "--output", str(out)])
+    saved = json.loads(out.read_text())["scenes"]["all"]
+    want = (
+        auc_exact([*errors_b[0], *errors_b[1]], (10,))["10"]
+        - auc_exact([*errors_a[0], *errors_a[1]], (10,))["10"]
+    )
+    assert saved["auc"]["auc@10"]["diff"] == pytest.approx(want)
+    assert saved["seeds"] == [2, 2] and saved["pairs"] == 3
+    for bad in (flags[:-2], [*flags[:2], "--a", "xfeat", *flags[4:]]):
+        with pytest.raises(SystemExit):
+            main(["compare", *bad, "--output", str(out)])
+        assert "one per seed" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["compare", *flags, "--results", str(tmp_path / "a0.json")])
+    assert "no --results" in capsys.readouterr().err
