@@ -111,6 +111,16 @@ class SamplingConfig:
     unsolvable one) weighs as much as a solved one instead of ~100x more in the
     gradient's noise. It changes the objective to a per-pair weighted loss; the
     floor bounds the weight of pairs whose runs all agree."""
+    loss_cap: float | None = None
+    """Cap each run's loss at this many degrees in the gradient (the metrics keep
+    the paper's loss); null: the paper's loss (linear to 25, then a square root,
+    constant above 75). On the shared training scenes every pair without fox is
+    solved (96 % under 5 degrees for pretrained XFeat) while half of the held-out
+    pairs fail beyond 10, so the pairs whose runs sometimes fail are where the
+    reward can teach what the held-out AUC reads. A cap of 20 scores those runs as
+    AUC@20 does (nothing beyond 20 counts) and gives a pair whose runs all fail
+    beyond it no advantage at all, where the paper's loss gives it RANSAC's
+    scatter of tens of degrees (fox: ~100x a Strecha pair's gradient noise)."""
     freeze_spread: bool = False
     """Hold each image's spread of key-point log-scores out of the gradient (the
     values, so the draws, are unchanged; ``common.sampling.keypoint_log_density``).

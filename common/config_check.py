@@ -73,6 +73,7 @@ def config_problems(config: Config) -> list[str]:
     for key, value in (
         ("sampling.advantage_std_floor", s.advantage_std_floor),
         ("sampling.spread", s.spread),
+        ("sampling.loss_cap", s.loss_cap),
     ):
         if value is not None and not value > 0:
             out.append(f"{key}: above 0 or null, got {value}")

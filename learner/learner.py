@@ -333,6 +333,10 @@ class Learner:
             losses = torch.tensor(
                 [r.loss for r in runs], dtype=torch.float32, device=self.device
             ).view(nX, nM)
+            if sc.loss_cap is not None:
+                # A pair whose runs all fail beyond the cap then gives no
+                # advantage at all, instead of tens of degrees of RANSAC noise.
+                losses = losses.clamp_max(sc.loss_cap)
             logp_hyps = self._hypothesis_log_probs(s, runs)
             total = total + reinforce_surrogate(
                 losses,

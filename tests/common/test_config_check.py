@@ -31,7 +31,11 @@ def test_every_problem_is_named_with_its_choices(tmp_path):
         Config(),
         model=dict(backbone="vgg", weights=str(tmp_path / "none.pth")),
         sampling=dict(
-            baseline="median", match_fraction=0.0, advantage_std_floor=0, spread=-1
+            baseline="median",
+            match_fraction=0.0,
+            advantage_std_floor=0,
+            spread=-1,
+            loss_cap=0,
         ),
         estimator=dict(name="magsac"),
         train=dict(max_staleness=2, workers=-1, device="gpu", batch_size=0),
@@ -52,6 +56,7 @@ def test_every_problem_is_named_with_its_choices(tmp_path):
         "data.pairs_per_scene: at least 1 or null, got 0",
         "sampling.advantage_std_floor: above 0 or null, got 0",
         "sampling.spread: above 0 or null, got -1",
+        "sampling.loss_cap: above 0 or null, got 0",
         "sampling.match_fraction: in (0, 1], got 0.0",
         "data.path: required for data.source=pairs",
         f"model.weights: {tmp_path / 'none.pth'} does not exist",

@@ -147,6 +147,27 @@ def test_advantage_std_floor_reaches_the_gradient():
     assert err < 1e-4
 
 
+def test_loss_cap_clamps_the_losses_of_the_gradient():
+    """sampling.loss_cap=C: the learner's gradient is the plain one for the
+    losses min(l, C), taken here; a pair whose runs all lie beyond C gives none."""
+    cap = 20.0
+    plain_cfg = _config()
+    cap_cfg = with_overrides(plain_cfg, sampling=dict(loss_cap=cap))
+    model, _ = build_backbone(plain_cfg.model)
+    plain, capped = Learner(plain_cfg, model, "cpu"), Learner(cap_cfg, model, "cpu")
+    pair = build_dataset(plain_cfg.data, "train")[0]
+    samples, tasks = plain.sample([pair], [0], graph=False)
+    losses = np.linspace(2.0, 40.0, len(tasks))
+    got = _gradient(capped, samples, _results(tasks, losses))
+    want = _gradient(plain, samples, _results(tasks, np.minimum(losses, cap)))
+    assert not torch.allclose(
+        want, _gradient(plain, samples, _results(tasks, losses)), rtol=1e-3
+    )
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-9)
+    beyond = _gradient(capped, samples, _results(tasks, losses + 25.0))
+    assert beyond.abs().max() == 0
+
+
 def test_freeze_spread_keeps_the_draws_and_changes_the_gradient():
     """sampling.freeze_spread reaches the learner: the same draws with the same
     log-probabilities (the values are unchanged), a different key-point gradient."""
