@@ -125,17 +125,24 @@ def _gradient(learner, samples, results) -> torch.Tensor:
     return torch.cat([p.grad.flatten() for p in params if p.grad is not None])
 
 
+def _plain_and(**sampling_overrides):
+    """A plain learner, one with ``sampling_overrides`` on the same model, and the
+    plain one's draws for one pair: ``(plain, other, samples, tasks)``."""
+    plain_cfg = _config()
+    other_cfg = with_overrides(plain_cfg, sampling=sampling_overrides)
+    model, _ = build_backbone(plain_cfg.model)
+    plain, other = Learner(plain_cfg, model, "cpu"), Learner(other_cfg, model, "cpu")
+    pair = build_dataset(plain_cfg.data, "train")[0]
+    samples, tasks = plain.sample([pair], [0], graph=False)
+    return plain, other, samples, tasks
+
+
 def test_advantage_std_floor_reaches_the_gradient():
     """sampling.advantage_std_floor: the learner's gradient for one pair is the
     plain one divided by the spread of the pair's losses + the floor (the same
     draws, the same model, losses chosen here)."""
     floor = 2.0
-    plain_cfg = _config()
-    floor_cfg = with_overrides(plain_cfg, sampling=dict(advantage_std_floor=floor))
-    model, _ = build_backbone(plain_cfg.model)
-    plain, floored = Learner(plain_cfg, model, "cpu"), Learner(floor_cfg, model, "cpu")
-    pair = build_dataset(plain_cfg.data, "train")[0]
-    samples, tasks = plain.sample([pair], [0], graph=False)
+    plain, floored, samples, tasks = _plain_and(advantage_std_floor=floor)
     losses = np.linspace(1.0, 17.0, len(tasks))
     results = _results(tasks, losses)
     grads = [_gradient(learner, samples, results) for learner in (plain, floored)]
@@ -151,12 +158,7 @@ def test_loss_cap_clamps_the_losses_of_the_gradient():
     """sampling.loss_cap=C: the learner's gradient is the plain one for the
     losses min(l, C), taken here; a pair whose runs all lie beyond C gives none."""
     cap = 20.0
-    plain_cfg = _config()
-    cap_cfg = with_overrides(plain_cfg, sampling=dict(loss_cap=cap))
-    model, _ = build_backbone(plain_cfg.model)
-    plain, capped = Learner(plain_cfg, model, "cpu"), Learner(cap_cfg, model, "cpu")
-    pair = build_dataset(plain_cfg.data, "train")[0]
-    samples, tasks = plain.sample([pair], [0], graph=False)
+    plain, capped, samples, tasks = _plain_and(loss_cap=cap)
     losses = np.linspace(2.0, 40.0, len(tasks))
     got = _gradient(capped, samples, _results(tasks, losses))
     want = _gradient(plain, samples, _results(tasks, np.minimum(losses, cap)))
