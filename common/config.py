@@ -136,7 +136,8 @@ class SamplingConfig:
     (run O, with the freeze: +7.5 % spread on its training images against its
     control), so a lower loss can only come from how the candidates rank, which
     is what the test's top-k reads. Pretrained XFeat's spread over its test
-    candidates: about 1.3 on the training scenes. Null: the scores as they are."""
+    candidates: about 1.3 on the training scenes. Null: the scores as they are.
+    Set, it supersedes ``freeze_spread`` (which then has no effect)."""
     candidates: str = "image"
     """Pixels key points are drawn from: ``image``, all of them (the paper's),
     ``test``, only those the test procedure can select (its threshold, NMS and
