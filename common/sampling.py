@@ -188,13 +188,13 @@ class Matches:
     ``idx0``/``idx1`` ``(K,)`` index the key points of image 0/1; ``dist`` ``(K,)``
     is the L2 descriptor distance (differentiable); ``ratio`` ``(K,)`` is the ratio
     of the distances to the first and second nearest neighbour in image 1 (NG-RANSAC's
-    side information; detached).
+    side information; detached), None where it was not asked for.
     """
 
     idx0: torch.Tensor
     idx1: torch.Tensor
     dist: torch.Tensor
-    ratio: torch.Tensor
+    ratio: torch.Tensor | None
 
     def __len__(self) -> int:
         return int(self.idx0.shape[0])
@@ -205,6 +205,14 @@ def descriptor_distances(desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tens
     sim = desc0 @ desc1.transpose(-1, -2)
     # sqrt has an infinite derivative at 0 (identical descriptors, e.g. a pixel drawn
     # twice): the clamp keeps the match term's gradient finite.
+    return torch.sqrt(torch.clamp(2.0 - 2.0 * sim, min=1e-12))
+
+
+def match_distances(desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tensor:
+    """L2 distances ``(K,)`` of paired L2-normalised descriptors ``(K, D)``: the
+    entries of :func:`descriptor_distances` for the pairs alone."""
+    sim = (desc0 * desc1).sum(-1)
+    # The same clamp as descriptor_distances: a match of two copies of one pixel.
     return torch.sqrt(torch.clamp(2.0 - 2.0 * sim, min=1e-12))
 
 
@@ -219,6 +227,7 @@ def mutual_nearest_neighbours(
     desc1: torch.Tensor,
     kpts1: torch.Tensor | None = None,
     exclude_radius: int = RATIO_EXCLUSION_RADIUS,
+    ratio: bool = True,
 ) -> Matches:
     """Mutual nearest neighbours in L2 over the ``(N, M)`` distance matrix.
 
@@ -234,20 +243,31 @@ def mutual_nearest_neighbours(
     NMS never produces, and a network that reads ratio 1 as "ambiguous" would
     down-weight the most confident key points. With no candidate left the ratio
     is 1, as for ``M = 1``. Without ``kpts1`` every other key point is a candidate
-    (right for NMS-ed key points only).
+    (right for NMS-ed key points only). ``ratio=False`` leaves it out (None):
+    without NG-RANSAC nothing reads it, and the window test costs as much as the
+    matching.
+
+    Only the K matches' distances carry a graph (:func:`match_distances`): the
+    selection is a step function of the descriptors, and a graph through the whole
+    ``(N, M)`` matrix would cost a backward pass of its size for K entries.
     """
-    dist = descriptor_distances(desc0, desc1)  # (N, M)
-    N, M = dist.shape
+    N, M = desc0.shape[0], desc1.shape[0]
     if N == 0 or M == 0:
-        empty = torch.zeros(0, dtype=torch.long, device=dist.device)
-        return Matches(empty, empty, dist.new_zeros(0), dist.new_zeros(0))
+        empty = torch.zeros(0, dtype=torch.long, device=desc0.device)
+        zeros = desc0.new_zeros(0)
+        return Matches(empty, empty, zeros, zeros if ratio else None)
     with torch.no_grad():
+        dist = descriptor_distances(desc0, desc1)  # (N, M)
         nn01 = dist.argmin(dim=1)  # (N,)
         nn10 = dist.argmin(dim=0)  # (M,)
         idx0 = torch.arange(N, device=dist.device)
         mutual = nn10[nn01] == idx0
         idx0 = idx0[mutual]
         idx1 = nn01[mutual]
+    dist01 = match_distances(desc0[idx0], desc1[idx1])
+    if not ratio:
+        return Matches(idx0, idx1, dist01, None)
+    with torch.no_grad():
         rows = dist[idx0]  # (K, M)
         if kpts1 is not None:
             k1 = kpts1.to(rows.device)
@@ -258,12 +278,12 @@ def mutual_nearest_neighbours(
         else:
             second = torch.full_like(rows[:, 0], float("inf"))
         first = rows.gather(1, idx1[:, None])[:, 0]
-        ratio = torch.where(
+        ratios = torch.where(
             torch.isfinite(second),
             first / second.clamp(min=1e-12),
             torch.ones_like(first),
         )
-    return Matches(idx0, idx1, dist[idx0, idx1], ratio)
+    return Matches(idx0, idx1, dist01, ratios)
 
 
 def match_log_density(dist: torch.Tensor) -> torch.Tensor:

@@ -139,7 +139,7 @@ class Learner:
         for x, ((i0, i1), draws) in enumerate(zip(r.mnn, r.draws, strict=True)):
             # The MNN list as drawn, with today's distances: the same formula as
             # mutual_nearest_neighbours, so unchanged weights give the same values.
-            dist = sampling.descriptor_distances(descs[0][x], descs[1][x])[i0, i1]
+            dist = sampling.match_distances(descs[0][x][i0], descs[1][x][i1])
             logp_matches.append(sampling.match_log_prob(dist, draws))
         log_weights: list[torch.Tensor | None] = []
         for (m0, m1, ratio), draws in zip(r.ngransac_inputs, r.draws, strict=True):
@@ -235,7 +235,9 @@ class Learner:
         )
         logp_matches, num_mnn, num_drawn, log_weights, tasks = [], [], [], [], []
         for x in range(nX):
-            mnn = sampling.mutual_nearest_neighbours(desc0[x], desc1[x], kpts1[x])
+            mnn = sampling.mutual_nearest_neighbours(
+                desc0[x], desc1[x], kpts1[x], ratio=self.ngransac is not None
+            )
             k = sampling.num_match_draws(len(mnn), sc.match_fraction)
             draws = sampling.sample_matches(mnn.dist, nM, k, self.generator)  # (nM, k)
             logp_matches.append(sampling.match_log_prob(mnn.dist, draws))
@@ -243,7 +245,7 @@ class Learner:
             num_drawn.append(k)
             m0 = kpts0[x][mnn.idx0].detach().cpu().numpy()  # (K, 2)
             m1 = kpts1[x][mnn.idx1].detach().cpu().numpy()
-            ratio = mnn.ratio.detach().cpu().numpy()
+            ratio = None if mnn.ratio is None else mnn.ratio.cpu().numpy()
             draws_np = draws.cpu().numpy()
             weights = self._ngransac_log_weights(pair, m0, m1, ratio, draws_np)
             if replay is not None:
@@ -276,7 +278,7 @@ class Learner:
         pair: Pair,
         m0: np.ndarray,
         m1: np.ndarray,
-        ratio: np.ndarray,
+        ratio: np.ndarray | None,
         draws: np.ndarray,
     ) -> torch.Tensor | None:
         """NG-RANSAC log weights ``(n_M, k)`` for one key-point sample's runs, one

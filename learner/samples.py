@@ -44,7 +44,8 @@ class Replay:
     mnn: list[tuple[torch.Tensor, torch.Tensor]]  # per key-point sample: idx0, idx1
     draws: list[torch.Tensor]  # per key-point sample: (n_M, k) into its MNN list
     # per key-point sample: NG-RANSAC's inputs m0 (K, 2), m1 (K, 2), ratio (K,)
-    ngransac_inputs: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+    # (None without NG-RANSAC, which alone reads it)
+    ngransac_inputs: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]
     # per image: the support (1, H, W) the key points were drawn from (None: all)
     support: list[torch.Tensor | None]
 

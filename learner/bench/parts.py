@@ -190,7 +190,8 @@ def learner_pair_cost(
     forward: both images through the backbone; keypoints: heat map, log density,
     ``n_X`` draws of N pixels (``sc.replacement`` as in training), their
     log-probability and descriptor look-up;
-    mnn: the ``n_X`` mutual-nearest-neighbour matchings; matches: ``n_M`` match draws
+    mnn: the ``n_X`` mutual-nearest-neighbour matchings (without NG-RANSAC's ratio,
+    which the trainer computes only for NG-RANSAC); matches: ``n_M`` match draws
     per key-point sample, their log-probability and the task arrays copied to the
     CPU; backward: the REINFORCE surrogate of ``n_X * n_M`` (random) losses.
     """
@@ -214,7 +215,9 @@ def learner_pair_cost(
             desc.append(d.view(nX, idx.shape[-1], -1))
     with timer("mnn"):
         mnns = [
-            sampling.mutual_nearest_neighbours(desc[0][x], desc[1][x], kpts[1][x])
+            sampling.mutual_nearest_neighbours(
+                desc[0][x], desc[1][x], kpts[1][x], ratio=False
+            )
             for x in range(nX)
         ]
     logp_matches = []

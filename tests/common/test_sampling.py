@@ -306,6 +306,38 @@ def test_duplicate_keypoints_match_once_and_distances_stay_differentiable():
 def test_mnn_empty_inputs():
     m = sampling.mutual_nearest_neighbours(torch.zeros(0, 4), torch.randn(3, 4))
     assert len(m) == 0
+    bare = sampling.mutual_nearest_neighbours(
+        torch.zeros(0, 4), torch.randn(3, 4), ratio=False
+    )
+    assert len(bare) == 0 and bare.ratio is None
+
+
+def test_mnn_distances_and_gradient_equal_the_full_matrix_ones():
+    """Only the matches' distances carry a graph: values and gradients equal those
+    taken through the whole distance matrix (the second method, by autograd), and
+    ``ratio=False`` changes nothing but the ratio."""
+    g = torch.Generator().manual_seed(0)
+    base = torch.randn(300, 16, generator=g)
+    desc0 = torch.nn.functional.normalize(base, dim=1).requires_grad_(True)
+    noisy = base[torch.randperm(300, generator=g)[:250]]
+    desc1 = torch.nn.functional.normalize(
+        noisy + 0.5 * torch.randn(250, 16, generator=g), dim=1
+    ).requires_grad_(True)
+    weights = torch.rand(300, generator=g)
+    m = sampling.mutual_nearest_neighbours(desc0, desc1)
+    assert len(m) > 50
+    full = sampling.descriptor_distances(desc0, desc1)[m.idx0, m.idx1]
+    assert torch.allclose(m.dist, full, atol=1e-6)
+    grads = [
+        torch.autograd.grad((d * weights[m.idx0]).sum(), (desc0, desc1))
+        for d in (m.dist, full)
+    ]
+    for a, b in zip(*grads, strict=True):
+        assert torch.allclose(a, b, atol=1e-5)
+    bare = sampling.mutual_nearest_neighbours(desc0, desc1, ratio=False)
+    assert bare.ratio is None
+    assert torch.equal(bare.idx0, m.idx0) and torch.equal(bare.idx1, m.idx1)
+    assert torch.equal(bare.dist, m.dist)
 
 
 def test_ratio_second_neighbour_is_a_distinct_keypoint_by_hand():
