@@ -202,17 +202,19 @@ class Matches:
 
 def descriptor_distances(desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tensor:
     """L2 distances ``(N, M)`` of L2-normalised descriptors ``(N, D)``, ``(M, D)``."""
-    sim = desc0 @ desc1.transpose(-1, -2)
-    # sqrt has an infinite derivative at 0 (identical descriptors, e.g. a pixel drawn
-    # twice): the clamp keeps the match term's gradient finite.
-    return torch.sqrt(torch.clamp(2.0 - 2.0 * sim, min=1e-12))
+    return _distance(desc0 @ desc1.transpose(-1, -2))
 
 
 def match_distances(desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tensor:
     """L2 distances ``(K,)`` of paired L2-normalised descriptors ``(K, D)``: the
     entries of :func:`descriptor_distances` for the pairs alone."""
-    sim = (desc0 * desc1).sum(-1)
-    # The same clamp as descriptor_distances: a match of two copies of one pixel.
+    return _distance((desc0 * desc1).sum(-1))
+
+
+def _distance(sim: torch.Tensor) -> torch.Tensor:
+    """L2 distance of unit vectors from their dot product."""
+    # sqrt has an infinite derivative at 0 (identical descriptors, e.g. a pixel drawn
+    # twice): the clamp keeps the match term's gradient finite.
     return torch.sqrt(torch.clamp(2.0 - 2.0 * sim, min=1e-12))
 
 
@@ -229,7 +231,9 @@ def mutual_nearest_neighbours(
     exclude_radius: int = RATIO_EXCLUSION_RADIUS,
     ratio: bool = True,
 ) -> Matches:
-    """Mutual nearest neighbours in L2 over the ``(N, M)`` distance matrix.
+    """Mutual nearest neighbours in L2 of L2-normalised descriptors ``(N, D)``,
+    ``(M, D)``: the largest dot products, which order the pairs as the distances
+    do (read directly, they save an ``(N, M)`` square root).
 
     Ties (duplicate key points have identical descriptors) resolve to the first
     index, so a pixel drawn several times is matched at most once.
@@ -257,18 +261,24 @@ def mutual_nearest_neighbours(
         zeros = desc0.new_zeros(0)
         return Matches(empty, empty, zeros, zeros if ratio else None)
     with torch.no_grad():
-        dist = descriptor_distances(desc0, desc1)  # (N, M)
-        nn01 = dist.argmin(dim=1)  # (N,)
-        nn10 = dist.argmin(dim=0)  # (M,)
-        idx0 = torch.arange(N, device=dist.device)
-        mutual = nn10[nn01] == idx0
-        idx0 = idx0[mutual]
-        idx1 = nn01[mutual]
+        sim = desc0 @ desc1.transpose(-1, -2)  # (N, M)
+        nn01 = sim.argmax(dim=1)  # (N,)
+        # Image 1's side through its column maxima, as values: an argmax over
+        # dim 0 runs strided, at three times the cost on CPU. Row i is the
+        # nearest neighbour of j = nn01[i] when it attains j's maximum, and of
+        # several such rows (copies of one pixel) the first is.
+        best = sim.gather(1, nn01[:, None])[:, 0]  # (N,)
+        idx0 = torch.nonzero(best == sim.amax(dim=0)[nn01])[:, 0]
+        j = nn01[idx0]
+        first_row = torch.full((M,), N, dtype=torch.long, device=sim.device)
+        first_row = first_row.scatter_reduce(0, j, idx0, "amin")  # (M,)
+        keep = first_row[j] == idx0
+        idx0, idx1 = idx0[keep], j[keep]
     dist01 = match_distances(desc0[idx0], desc1[idx1])
     if not ratio:
         return Matches(idx0, idx1, dist01, None)
     with torch.no_grad():
-        rows = dist[idx0]  # (K, M)
+        rows = _distance(sim[idx0])  # (K, M)
         if kpts1 is not None:
             k1 = kpts1.to(rows.device)
             near = (k1[idx1][:, None, :] - k1[None]).abs().amax(-1)  # (K, M)

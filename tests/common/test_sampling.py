@@ -312,6 +312,28 @@ def test_mnn_empty_inputs():
     assert len(bare) == 0 and bare.ratio is None
 
 
+def test_mnn_equals_argmin_of_the_distance_matrix_both_ways_with_copies():
+    """The matches equal the definition computed a second way: argmin of the
+    distance matrix along each axis, first index on ties, with several pixels
+    present two or three times in both images (as i.i.d. draws give)."""
+    g = torch.Generator().manual_seed(3)
+    base = torch.nn.functional.normalize(torch.randn(400, 8, generator=g), dim=1)
+    idx0 = torch.randint(0, 400, (350,), generator=g)  # repeats: copies
+    idx1 = torch.randint(0, 400, (330,), generator=g)
+    desc0 = base[idx0]
+    desc1 = torch.nn.functional.normalize(
+        base[idx1] + 0.05 * torch.randn(330, 8, generator=g), dim=1
+    )
+    desc1[100:130] = desc1[:30]  # exact copies in image 1 too
+    d = sampling.descriptor_distances(desc0, desc1)
+    nn01, nn10 = d.argmin(1), d.argmin(0)
+    expected = [(i, int(nn01[i])) for i in range(350) if int(nn10[nn01[i]]) == i]
+    m = sampling.mutual_nearest_neighbours(desc0, desc1)
+    assert len(expected) > 100
+    assert list(zip(m.idx0.tolist(), m.idx1.tolist(), strict=True)) == expected
+    assert len(set(m.idx1.tolist())) == len(m)
+
+
 def test_mnn_distances_and_gradient_equal_the_full_matrix_ones():
     """Only the matches' distances carry a graph: values and gradients equal those
     taken through the whole distance matrix (the second method, by autograd), and
