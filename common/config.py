@@ -71,6 +71,12 @@ class DataConfig:
     val_max_pairs: int | None = None
     """Validate on at most this many pairs of the validation data, evenly spread
     over it (a cheaper curve during training); None: all."""
+    split_images: int | None = None
+    """Hold out images of each folder instead of whole folders (a user's own
+    scene): of a folder's images sorted by name every N-th, from the first, is a
+    training image and the others are held out; training reads pairs of two
+    training images, validation pairs of two held-out ones (of ``val_path``'s
+    folders, or of ``path``'s when ``val_path`` is None). None: off."""
     seed: int = 0
     """Seed of the synthetic scene generator (scenes are deterministic by seed)."""
 

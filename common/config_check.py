@@ -70,6 +70,10 @@ def config_problems(config: Config) -> list[str]:
     ]
     if d.pairs_per_scene is not None and d.pairs_per_scene < 1:
         out.append(f"data.pairs_per_scene: at least 1 or null, got {d.pairs_per_scene}")
+    if d.split_images is not None and d.split_images < 2:
+        out.append(f"data.split_images: at least 2 or null, got {d.split_images}")
+    if d.split_images is not None and d.source == "synthetic":
+        out.append("data.split_images: needs real folders (data.source is synthetic)")
     for key, value in (
         ("sampling.advantage_std_floor", s.advantage_std_floor),
         ("sampling.spread", s.spread),

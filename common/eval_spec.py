@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.data import SyntheticDataset, detect_layout, open_folder
+from common.data.split import ImageSplit
 from common.estimators import estimator_names
 from common.evaluation import DETECTIONS, FEATURE_NAMES
 
@@ -57,6 +58,10 @@ class EvalConfig(FeatureOptions):
     """Resize so the longer image side is at most this (K scaled); None: as is."""
     max_pairs: int | None = None
     """Evaluate at most this many pairs per folder (the first ones)."""
+    split_images: int | None = None
+    """Evaluate only pairs of two held-out images of each folder: of its images
+    sorted by name every N-th, from the first, is a training image (training's
+    ``data.split_images``), the rest are held out. None: every pair."""
     output: str = "results.json"
     """results.json path; the table (.md) and the plot (.png) go beside it."""
     detection: str = "paper"
@@ -161,6 +166,8 @@ def open_dataset(spec: DataSpec, cfg: EvalConfig):
     fmt = spec.format or cfg.format
     if fmt is None and spec.path == "synthetic":
         fmt = "synthetic"
+    if fmt == "synthetic" and cfg.split_images is not None:
+        raise ValueError("--split-images: synthetic pairs share no images to split")
     if fmt == "synthetic":
         ds = SyntheticDataset(
             cfg.synthetic_pairs, first_seed=cfg.seed, max_image_dim=cfg.max_image_dim
@@ -171,7 +178,10 @@ def open_dataset(spec: DataSpec, cfg: EvalConfig):
         raise FileNotFoundError(f"--data {spec.path}: folder not found")
     if fmt is not None and fmt not in FORMATS:
         raise ValueError(f"--format {fmt!r}: choices {', '.join(FORMATS)}")
-    return open_folder(spec.path, fmt, cfg.vis_threshold, cfg.max_image_dim)
+    folder = open_folder(spec.path, fmt, cfg.vis_threshold, cfg.max_image_dim)
+    if cfg.split_images is None:
+        return folder
+    return ImageSplit(folder, cfg.split_images, "val")
 
 
 def check_config(cfg: EvalConfig) -> None:
@@ -188,6 +198,8 @@ def check_config(cfg: EvalConfig) -> None:
         raise ValueError("--estimator ngransac needs --ngransac-weights PATH")
     if cfg.workers < 0:
         raise ValueError("--workers: 0 (in-process) or the number of Ray actors")
+    if cfg.split_images is not None and cfg.split_images < 2:
+        raise ValueError(f"--split-images: at least 2, got {cfg.split_images}")
     methods = parse_methods(cfg.features, cfg.weights)
     if cfg.detection not in DETECTIONS:
         raise ValueError(

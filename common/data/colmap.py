@@ -166,6 +166,11 @@ class ColmapDataset:
         i, j = self.pairs[index]
         return f"{pair_stem(self.images[i].name)}-{pair_stem(self.images[j].name)}"
 
+    def pair_images(self, index: int) -> tuple[str, str]:
+        """The two image names of pair ``index`` (no file is read)."""
+        i, j = self.pairs[index]
+        return self.images[i].name, self.images[j].name
+
     def _image(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         cam, K = self.camera(k)
         path = self.image_dir / self.images[k].name

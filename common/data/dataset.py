@@ -17,6 +17,7 @@ from common.data.colmap_model import find_model
 from common.data.errors import BadInputError
 from common.data.multi import open_many
 from common.data.pairs import PAIRS_FILE, PairsDataset
+from common.data.split import ImageSplit
 from common.data.synthetic import SyntheticDataset
 from common.data.yi import YiDataset
 from common.types import Pair
@@ -118,12 +119,21 @@ def build_dataset(cfg: DataConfig, split: str) -> PairDataset:
             raise ConfigError(
                 f"data.source is {expect} but {path} holds the {found} layout"
             )
-        return open_folder(
+        folder = open_folder(
             path, found, cfg.vis_threshold, cfg.max_image_dim, pair_bounds(found, cfg)
         )
+        if cfg.split_images is None:
+            return folder
+        return ImageSplit(folder, cfg.split_images, split)
 
     if split == "val" and cfg.val_path is not None:
         return open_many(cfg.val_path, open_one)
+    if split == "val" and cfg.split_images is not None:
+        if cfg.source == "synthetic" or cfg.path is None:
+            raise ConfigError("data.split_images: needs data.path (real folders)")
+        if cfg.source == "multi":
+            return open_many(cfg.path, open_one)
+        return open_one(cfg.path, None, cfg.source)
     if split == "train" and cfg.source != "synthetic":
         if cfg.path is None:
             raise ConfigError(f"data.path: required for data.source={cfg.source}")

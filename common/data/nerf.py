@@ -264,6 +264,11 @@ class NerfDataset:
         i, j = self.pairs[index]
         return f"{pair_stem(self.frames[i].name)}-{pair_stem(self.frames[j].name)}"
 
+    def pair_images(self, index: int) -> tuple[str, str]:
+        """The two frame names of pair ``index`` (no file is read)."""
+        i, j = self.pairs[index]
+        return self.frames[i].name, self.frames[j].name
+
     def _image(self, frame: Frame) -> np.ndarray:
         image = read_image(frame.path)
         if image.shape[:2] != (frame.height, frame.width):

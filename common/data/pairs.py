@@ -87,6 +87,16 @@ class PairsDataset:
         names = [Path(tok).stem for tok in tokens[:2]]
         return "-".join(names)
 
+    def pair_images(self, index: int) -> tuple[str, str]:
+        """The two image names of line ``index`` as written (no file is read)."""
+        tokens = self.lines[index][1]
+        if len(tokens) < 2:
+            line = self.lines[index][0]
+            raise BadInputError(
+                self.file, "image names", "fewer than 2 fields", line=line
+            )
+        return tokens[0], tokens[1]
+
     def parse(self, index: int) -> tuple[str, str, np.ndarray, np.ndarray, np.ndarray]:
         """``(name0, name1, K0, K1, T_0to1)`` of one line, validated."""
         line, tokens = self.lines[index]

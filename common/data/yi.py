@@ -165,6 +165,11 @@ class YiDataset:
         i, j = self.pairs[index]
         return f"{Path(self.images[i]).stem}-{Path(self.images[j]).stem}"
 
+    def pair_images(self, index: int) -> tuple[str, str]:
+        """The two image names of pair ``index`` (no file is read)."""
+        i, j = self.pairs[index]
+        return self.images[i], self.images[j]
+
     def calibration(self, i: int) -> Calibration:
         if i not in self._calibration_cache:
             self._calibration_cache[i] = read_calibration(
