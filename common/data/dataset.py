@@ -1,8 +1,9 @@
 """One entry point from a :class:`DataConfig` to a dataset of pairs.
 
 Validation data: ``cfg.val_path`` (any folder layout, detected) when given, whatever
-the training source; otherwise ``cfg.synthetic_val_pairs`` synthetic pairs whose seeds
-are disjoint from the training ones.
+the training source; with ``cfg.split_images`` the held-out images of the training
+folders; otherwise ``cfg.synthetic_val_pairs`` synthetic pairs whose seeds are
+disjoint from the training ones.
 """
 
 from __future__ import annotations
