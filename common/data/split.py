@@ -50,6 +50,9 @@ class ImageSplit:
         self.every = every
         self.side = side
         self.scene = getattr(dataset, "scene", "")
+        # Frames the reader dropped (nerf) are still reported by the evaluator.
+        self.bad_frames = getattr(dataset, "bad_frames", {})
+        self.missing_frames = getattr(dataset, "missing_frames", [])
         names: list[tuple[int, tuple[str, str]]] = []
         self.bad_lines: list[BadInputError] = []
         for index in range(len(dataset)):
