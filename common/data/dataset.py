@@ -129,13 +129,10 @@ def build_dataset(cfg: DataConfig, split: str) -> PairDataset:
 
     if split == "val" and cfg.val_path is not None:
         return open_many(cfg.val_path, open_one)
-    if split == "val" and cfg.split_images is not None:
-        if cfg.source == "synthetic" or cfg.path is None:
-            raise ConfigError("data.split_images: needs data.path (real folders)")
-        if cfg.source == "multi":
-            return open_many(cfg.path, open_one)
-        return open_one(cfg.path, None, cfg.source)
-    if split == "train" and cfg.source != "synthetic":
+    if cfg.split_images is not None and cfg.source == "synthetic":
+        raise ConfigError("data.split_images: needs real folders in data.path")
+    # Held-out images of the training folders validate when no val_path is given.
+    if cfg.source != "synthetic" and (split == "train" or cfg.split_images is not None):
         if cfg.path is None:
             raise ConfigError(f"data.path: required for data.source={cfg.source}")
         if cfg.source == "multi":

@@ -67,7 +67,6 @@ class ImageSplit:
                 stacklevel=2,
             )
         sides = split_names((n for _, pair in names for n in pair), every)
-        self.sides = sides
         self.indices = [
             index
             for index, (name0, name1) in names
