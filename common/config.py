@@ -77,6 +77,13 @@ class DataConfig:
     training image and the others are held out; training reads pairs of two
     training images, validation pairs of two held-out ones (of ``val_path``'s
     folders, or of ``path``'s when ``val_path`` is None). None: off."""
+    augment_scale: float = 1.0
+    """Training pairs only: shrink each image by a factor drawn uniformly from
+    ``[augment_scale, 1]`` (after ``max_image_dim``; K mapped, the pose exact);
+    1: off (``common/data/augment.py``)."""
+    augment_photometric: float = 0.0
+    """Training pairs only: colour-jitter strength in ``[0, 1]`` per image
+    (contrast, brightness, gamma, noise; ``common/data/augment.py``); 0: off."""
     seed: int = 0
     """Seed of the synthetic scene generator (scenes are deterministic by seed)."""
 

@@ -74,6 +74,10 @@ def config_problems(config: Config) -> list[str]:
         out.append(f"data.split_images: at least 2 or null, got {d.split_images}")
     if d.split_images is not None and d.source == "synthetic":
         out.append("data.split_images: needs real folders (data.source is synthetic)")
+    if not 0.0 < d.augment_scale <= 1.0:
+        out.append(f"data.augment_scale: in (0, 1], got {d.augment_scale}")
+    if not 0.0 <= d.augment_photometric <= 1.0:
+        out.append(f"data.augment_photometric: in [0, 1], got {d.augment_photometric}")
     for key, value in (
         ("sampling.advantage_std_floor", s.advantage_std_floor),
         ("sampling.spread", s.spread),

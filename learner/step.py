@@ -5,6 +5,7 @@ here: the black box is whatever ``submit``/``gather`` object it is given."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,11 +27,19 @@ class PairStream:
     position in the stream (``cursor``) is all a checkpoint needs to continue it.
     With ``pairs_per_scene`` an epoch holds at most that many pairs of each scene
     (the folders of a multi-folder dataset), a fresh random subset each epoch, so
-    a scene with many pairs does not outweigh the others.
+    a scene with many pairs does not outweigh the others. ``augment(pair, rng)``
+    (e.g. :func:`common.data.augment.augment_pair`) changes each pair read, with a
+    generator seeded by ``(seed, position)``: a resumed run sees the same images,
+    and a pair met again in a later epoch is changed differently.
     """
 
     def __init__(
-        self, dataset, seed: int, cursor: int = 0, pairs_per_scene: int | None = None
+        self,
+        dataset,
+        seed: int,
+        cursor: int = 0,
+        pairs_per_scene: int | None = None,
+        augment: Callable[[Pair, np.random.Generator], Pair] | None = None,
     ) -> None:
         if len(dataset) == 0:
             raise ValueError("the training dataset has no pairs")
@@ -40,6 +49,7 @@ class PairStream:
         self.seed = seed
         self.cursor = cursor
         self.pairs_per_scene = pairs_per_scene
+        self.augment = augment
         starts = list(getattr(dataset, "starts", [0, len(dataset)]))
         # [(start, stop)] per scene
         self.scenes = list(zip(starts[:-1], starts[1:], strict=True))
@@ -76,10 +86,15 @@ class PairStream:
         # epoch boundary, or across epochs' subsets with pairs_per_scene).
         missed: set[int] = set()
         while len(pairs) < batch_size:
-            idx = self._index(self.cursor)
+            position, idx = self.cursor, self._index(self.cursor)
             self.cursor += 1
             try:
-                pairs.append(self.dataset[idx])
+                pair = self.dataset[idx]
+                if self.augment is not None:
+                    # The 1 keeps these seeds apart from epoch_order's (seed, epoch).
+                    rng = np.random.default_rng([self.seed, 1, position])
+                    pair = self.augment(pair, rng)
+                pairs.append(pair)
                 ids.append(idx)
                 missed.clear()
             except BadInputError as e:

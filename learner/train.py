@@ -37,6 +37,7 @@ from common.config import (
 )
 from common.config_check import check_config
 from common.data import build_dataset
+from common.data.augment import pair_augmentation
 from common.errors import RunStopped
 from common.models.ngransac import NGRansacNet, load_ngransac, save_ngransac
 from common.models.registry import build_backbone, export_backbone
@@ -102,6 +103,7 @@ def main(
         build_dataset(config.data, "train"),
         tc.seed,
         pairs_per_scene=config.data.pairs_per_scene,
+        augment=pair_augmentation(config.data),
     )
     metrics_path = run_dir / "metrics.jsonl"
     saved = {"step": None}  # the step of the last checkpoint written or loaded

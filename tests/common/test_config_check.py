@@ -40,7 +40,9 @@ def test_every_problem_is_named_with_its_choices(tmp_path):
         estimator=dict(name="magsac"),
         train=dict(max_staleness=2, workers=-1, device="gpu", batch_size=0),
         wandb=dict(mode="on"),
-        data=dict(source="pairs", pairs_per_scene=0),
+        data=dict(
+            source="pairs", pairs_per_scene=0, augment_scale=0, augment_photometric=2
+        ),
     )
     problems = config_problems(bad)
     expected = [
@@ -54,6 +56,8 @@ def test_every_problem_is_named_with_its_choices(tmp_path):
         "train.batch_size: must be at least 1, got 0",
         "train.workers: must be at least 0, got -1",
         "data.pairs_per_scene: at least 1 or null, got 0",
+        "data.augment_scale: in (0, 1], got 0",
+        "data.augment_photometric: in [0, 1], got 2",
         "sampling.advantage_std_floor: above 0 or null, got 0",
         "sampling.spread: above 0 or null, got -1",
         "sampling.loss_cap: above 0 or null, got 0",
