@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.config import DataConfig
+from common.config import DataConfig, ModelConfig
+from common.data import PairsDataset
 from common.data.augment import (
     BRIGHTNESS,
     CONTRAST,
@@ -16,8 +17,13 @@ from common.data.augment import (
     augment_pair,
     pair_augmentation,
 )
+from common.detection import detect, match_detections
+from common.geometry import normalize_points
+from common.metrics import gt_inlier_mask
+from common.models.registry import build_backbone
 from common.types import Pair
 from learner.step import PairStream
+from tests.conftest import SHARED
 
 K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
 
@@ -126,3 +132,33 @@ def test_the_stream_augments_repeatably_and_afresh_each_epoch():
     for i, p in zip(ids1, second, strict=True):
         assert not np.array_equal(p.K0, by_id[i].K0)
     assert all(p.image0.shape == (48, 64, 3) for p in data.pairs)
+
+
+def gt_share(model, pair: Pair) -> float:
+    """Share of the test procedure's MNN matches that the ground truth accepts."""
+    det0, det1 = detect(model, pair.image0), detect(model, pair.image1)
+    m = match_detections(det0, det1)
+    kpts0, kpts1 = det0.kpts[m.idx0].numpy(), det1.kpts[m.idx1].numpy()
+    x0, x1 = normalize_points(kpts0, pair.K0), normalize_points(kpts1, pair.K1)
+    return float(gt_inlier_mask(x0, x1, pair.T_0to1).mean())
+
+
+def test_a_real_pair_keeps_its_ground_truth_after_augmentation():
+    # Fountain pair with its true pose: the matches of pretrained XFeat on the
+    # augmented images agree with the mapped K's as often as on the originals,
+    # while the unmapped K's (the shrink ignored) lose most of them.
+    fountain = SHARED / "data" / "train" / "strecha" / "fountain_p11"
+    pair = PairsDataset(fountain, max_image_dim=640)[0]
+    model, _ = build_backbone(ModelConfig())
+    model.eval()
+    before = gt_share(model, pair)
+    out = augment_pair(pair, np.random.default_rng(0), scale=0.7, photometric=1.0)
+    assert out.image0.shape != pair.image0.shape
+    after = gt_share(model, out)
+    unmapped = Pair(out.image0, out.image1, pair.K0, pair.K1, pair.T_0to1)
+    unmapped = gt_share(model, unmapped)
+    # Shrunk images localise key points less finely, so a few matches drop out
+    # of the GT's threshold (0.57 -> 0.53 here); ignoring the shrink drops nearly
+    # all of them (0.01).
+    assert before > 0.4 and after > 0.8 * before
+    assert unmapped < 0.2 * after
