@@ -7,12 +7,15 @@ Each image of a pair is changed on its own, from a generator the caller seeds
 - **scale** (``data.augment_scale = a < 1``): the image is shrunk by a factor
   drawn uniformly from ``[a, 1]`` and K is mapped with it
   (:func:`common.data.io.resize_pair`; pose unchanged). The two images of a pair
-  get different factors, so the scale change between them varies too.
+  get different factors, so the scale change between them varies too. A
+  shrunk image has fewer NMS maxima: with ``sampling.candidates=rank`` and
+  ``replacement=false`` an image whose support falls below
+  ``sampling.num_keypoints`` gives all of it (issue 15's run with 0.7 on 640 px
+  images drew 1,900 distinct points a sample instead of 2,000).
 - **photometric** (``data.augment_photometric = p > 0``): contrast gain in
   ``1 +- 0.3 p``, brightness offset in ``+- 25 p`` grey levels, gamma
   ``exp(+- 0.3 p)`` and Gaussian noise with a standard deviation up to ``5 p``
-  grey levels (ranges of kornia's and torchvision's colour jitter). Geometry is
-  untouched.
+  grey levels. Geometry is untouched.
 
 Why: a reward fitted on a few hundred training pairs can learn what makes those
 particular images' key points good (issue 15's own-scene run gained on its
