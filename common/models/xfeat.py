@@ -211,6 +211,10 @@ class XFeat(FeatureNet):
         super().__init__()
         self.net = XFeatModel()
         self.reliability = reliability
+        # nn.Module starts in training mode without calling train(): without this
+        # a fresh network would normalise with batch statistics until its first
+        # train() or eval().
+        self.train()
 
     def train(self, mode: bool = True) -> XFeat:
         super().train(mode)

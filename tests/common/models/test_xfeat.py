@@ -183,6 +183,16 @@ def test_batch_norm_stays_frozen_when_training(weights):
         assert torch.equal(v, before[k]), k
 
 
+def test_a_fresh_network_normalises_with_its_running_statistics(weights):
+    # Before any train() or eval() call: the state nn.Module starts in, which
+    # normalised with batch statistics until the network's first mode call.
+    image = photo(96, 64)
+    with torch.no_grad():
+        fresh, _ = load_xfeat(weights)(image)
+        expected, _ = load_xfeat(weights).eval()(image)
+    torch.testing.assert_close(fresh, expected)
+
+
 @pytest.mark.parametrize("reliability", [True, False])
 def test_reliability_head_learns_only_when_in_the_distribution(weights, reliability):
     model = load_xfeat(weights, reliability=reliability).train()
