@@ -69,7 +69,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     ),
     "diagnose": (
         "learner.diagnose",
-        "gradient SNR per parameter group; training vs test key-point distribution",
+        "gradient SNR per group; training vs test key points; where the reward pulls",
         "output",
     ),
     "calibrate": (

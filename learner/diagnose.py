@@ -19,6 +19,12 @@ Writes ``snr.json``, ``snr.md`` and ``snr.png`` into ``--output``.
 ``--pairs`` pairs, for the configured distribution and for the cell softmax
 alone (XFeat with ``reliability=False``, the distribution an adapter without the
 reliability trained on). Writes ``keypoints.json`` and ``keypoints.md``.
+
+``credit``: where the reward pulls key-point probability on ``--pairs`` pairs
+(``--estimates`` one-step estimates each), by groups of candidates (score rank,
+texture, ground-truth match), beside a shuffled-loss control
+(:mod:`learner.credit`). Writes ``credit.json``, ``credit.md``, ``credit.png``
+and ``credit_map.png``.
 """
 
 from __future__ import annotations
@@ -39,20 +45,24 @@ from common.data import build_dataset
 from common.data.errors import BadInputError
 from common.data.multi import spread_indices
 from common.models.registry import build_backbone
+from learner import credit
 from learner.keypoint_match import keypoint_match
 from learner.learner import Learner
 from learner.snr import flat_group_grads, snr_from_samples
 from rollout.pool import make_pool
 
 COMMAND = "diagnose"
-HELP = "gradient SNR per parameter group; training vs test key-point distribution"
-WHATS = ("snr", "keypoints")
+HELP = (
+    "gradient SNR per parameter group; training vs test key-point distribution; "
+    "where the reward pulls key points"
+)
+WHATS = ("snr", "keypoints", "credit")
 
 
 @dataclass(frozen=True)
 class DiagnoseConfig:
     what: str = "snr"
-    """Which measurement: snr or keypoints."""
+    """Which measurement: snr, keypoints or credit."""
     config: str | None = None
     """Training YAML or preset whose run is measured."""
     overrides: tuple[str, ...] = ()
@@ -62,7 +72,7 @@ class DiagnoseConfig:
     pairs: int = 8
     """Pairs, spread evenly over the split."""
     estimates: int = 8
-    """snr: independent one-pair REINFORCE estimates per pair."""
+    """snr, credit: independent one-pair REINFORCE estimates per pair."""
     output: str = "diagnose"
     """Output folder."""
 
@@ -249,6 +259,8 @@ def main(cfg: DiagnoseConfig) -> Path:
         plot_snr(result, out / "snr.png", " ".join(cfg.overrides)[:150])
         print(table)
         return out / "snr.json"
+    if cfg.what == "credit":
+        return credit.run(config, pairs, cfg.estimates, out, " ".join(cfg.overrides))
     result = measure_keypoints(config, pairs)
     (out / "keypoints.json").write_text(json.dumps(result, indent=1))
     table = keypoints_table(result)

@@ -78,6 +78,11 @@ class Learner:
         self.step = 0
         self.policy_version = 0
         self.timings = {"forward": 0.0, "sampling": 0.0}
+        # A list: every forward's log-score map ``(1, H, W)`` enters the graph as
+        # a fresh leaf appended here, cut from the weights, so a surrogate's
+        # gradient with respect to it is the reward's pull on each pixel
+        # (``rfp diagnose --what credit``, learner/credit.py). None in training.
+        self.logit_leaves: list[torch.Tensor] | None = None
 
     # ----------------------------------------------------------------- sampling
     def sample(
@@ -172,6 +177,9 @@ class Learner:
         self.timings["forward"] += self._clock() - t0
         size = image.shape[:2]
         logits = self.model.keypoint_logits(score, size)  # (1, H, W)
+        if self.logit_leaves is not None:
+            logits = logits.detach().requires_grad_(True)
+            self.logit_leaves.append(logits)
         sc = self.config.sampling
         if support is None and sc.candidates in ("test", "rank"):
             with torch.no_grad():
