@@ -25,11 +25,16 @@ reliability trained on). Writes ``keypoints.json`` and ``keypoints.md``.
 texture, ground-truth match), beside a shuffled-loss control
 (:mod:`learner.credit`). Writes ``credit.json``, ``credit.md``, ``credit.png``
 and ``credit_map.png``.
+
+``shift``: where each ``--weights`` network (fine-tuned, a control, a random
+change) moved key points against the configured one, on both images of
+``--pairs`` pairs (:mod:`learner.shift`). Writes ``shift.json`` and ``shift.md``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -48,6 +53,7 @@ from common.models.registry import build_backbone
 from learner import credit
 from learner.keypoint_match import keypoint_match
 from learner.learner import Learner
+from learner.shift import measure_shift, shift_table
 from learner.snr import flat_group_grads, snr_from_samples
 from rollout.pool import make_pool
 
@@ -56,13 +62,13 @@ HELP = (
     "gradient SNR per parameter group; training vs test key-point distribution; "
     "where the reward pulls key points"
 )
-WHATS = ("snr", "keypoints", "credit")
+WHATS = ("snr", "keypoints", "credit", "shift")
 
 
 @dataclass(frozen=True)
 class DiagnoseConfig:
     what: str = "snr"
-    """Which measurement: snr, keypoints or credit."""
+    """Which measurement: snr, keypoints, credit or shift."""
     config: str | None = None
     """Training YAML or preset whose run is measured."""
     overrides: tuple[str, ...] = ()
@@ -73,6 +79,9 @@ class DiagnoseConfig:
     """Pairs, spread evenly over the split."""
     estimates: int = 8
     """snr, credit: independent one-pair REINFORCE estimates per pair."""
+    weights: tuple[str, ...] = ()
+    """shift: weights files of the configured backbone to set against the
+    configured network, each NAME=PATH or PATH (named by its file name)."""
     output: str = "diagnose"
     """Output folder."""
 
@@ -259,6 +268,8 @@ def main(cfg: DiagnoseConfig) -> Path:
         plot_snr(result, out / "snr.png", " ".join(cfg.overrides)[:150])
         print(table)
         return out / "snr.json"
+    if cfg.what == "shift":
+        return _shift(config, pairs, cfg.weights, out)
     if cfg.what == "credit":
         return credit.run(config, pairs, cfg.estimates, out, " ".join(cfg.overrides))
     result = measure_keypoints(config, pairs)
@@ -267,6 +278,30 @@ def main(cfg: DiagnoseConfig) -> Path:
     (out / "keypoints.md").write_text(table + "\n")
     print(table)
     return out / "keypoints.json"
+
+
+def _shift(config: Config, pairs: list, weights: tuple[str, ...], out: Path) -> Path:
+    if not weights:
+        raise ValueError("--what shift needs --weights PATH (once per network)")
+    reference, _ = build_backbone(config.model)
+    models = {}
+    for spec in weights:
+        name, _, path = spec.rpartition("=")
+        name = name or Path(path).stem
+        models[name] = build_backbone(dataclasses.replace(config.model, weights=path))[
+            0
+        ]
+    images = [im for p in pairs for im in (p.image0, p.image1)]
+
+    def progress(n: int) -> None:
+        print(f"shift: image {n + 1}/{len(images)}", file=sys.stderr)
+
+    result = measure_shift(reference, models, images, config.sampling, progress)
+    (out / "shift.json").write_text(json.dumps(result, indent=1))
+    table = shift_table(result)
+    (out / "shift.md").write_text(table + "\n")
+    print(table)
+    return out / "shift.json"
 
 
 def _in_process(config: Config) -> Config:
@@ -279,11 +314,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     flags.add_arguments(
         parser,
         DiagnoseConfig,
-        repeat=("overrides",),
+        repeat=("overrides", "weights"),
         custom={
             "what": {"choices": WHATS, "required": True},
             "overrides": {"names": ["--set"], "metavar": "KEY=VALUE"},
             "split": {"choices": ("train", "val")},
+            "weights": {"metavar": "[NAME=]PATH"},
         },
     )
 
