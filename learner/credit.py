@@ -317,7 +317,9 @@ def plot_map(image: np.ndarray, pull: np.ndarray, path, title: str) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     axes[0].imshow(image)
     axes[1].imshow(image.mean(-1) if image.ndim == 3 else image, cmap="gray", alpha=0.5)
-    im = axes[1].imshow(smooth, cmap="RdBu_r", vmin=-lim, vmax=lim, alpha=0.8)
+    # Pixels no candidate's window reaches stay transparent over the image.
+    shown = np.ma.masked_where(smooth == 0, smooth)
+    im = axes[1].imshow(shown, cmap="RdBu_r", vmin=-lim, vmax=lim)
     fig.colorbar(im, ax=axes[1], fraction=0.03)
     for ax in axes:
         ax.axis("off")
