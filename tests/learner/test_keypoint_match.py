@@ -11,29 +11,10 @@ import torch
 
 from common.config import ModelConfig
 from common.data import PairsDataset
-from common.models.base import FeatureNet
 from common.models.registry import build_backbone
 from learner.keypoint_match import keypoint_match
 from tests.conftest import SHARED
-
-
-class MapNet(FeatureNet):
-    """Key-point logits = a fixed map; the test score = exp(logits) / 100."""
-
-    test_threshold = 0.005
-
-    def __init__(self, logits: torch.Tensor) -> None:
-        super().__init__()
-        self.logits = torch.nn.Parameter(logits)
-
-    def forward(self, image):
-        return self.logits[None, None], torch.zeros(1, 2, *self.logits.shape)
-
-    def keypoint_logits(self, score, size=None):
-        return score[:, 0]
-
-    def detection_scores(self, score, size=None):
-        return score[:, 0].exp() / 100.0
+from tests.helpers.mapnet import MapNet
 
 
 def test_hand_worked_map():
@@ -44,7 +25,7 @@ def test_hand_worked_map():
     pixels away from them (ties survive), top-k = 2 the two peaks."""
     L = torch.zeros(20, 20)
     L[10, 10], L[3, 3] = math.log(10.0), math.log(2.0)
-    model = MapNet(L)
+    model = MapNet(L, threshold=0.005, scale=100.0)
     r = keypoint_match(
         model,
         np.zeros((20, 20, 3), np.uint8),

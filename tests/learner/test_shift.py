@@ -12,34 +12,12 @@ import torch
 
 from common import detection
 from common.config import ModelConfig, SamplingConfig
-from common.models.base import FeatureNet
 from common.models.registry import build_backbone
 from learner.credit import fifths
 from learner.diagnose import DiagnoseConfig, main
 from learner.shift import image_shift
 from tests.conftest import SHARED
-
-
-class MapNet(FeatureNet):
-    """Key-point logits = a fixed map; test score = exp(logits); no threshold."""
-
-    test_threshold = None
-
-    def __init__(self, logits: torch.Tensor) -> None:
-        super().__init__()
-        self.logits = torch.nn.Parameter(logits)
-
-    def forward(self, image):
-        return self.logits[None, None], torch.zeros(1, 2, *self.logits.shape)
-
-    def keypoint_logits(self, score, size=None):
-        return score[:, 0]
-
-    def detection_scores(self, score, size=None):
-        return score[:, 0].exp()
-
-    def describe(self, desc, kpts):
-        return torch.nn.functional.normalize(torch.ones(1, kpts.shape[1], 2), dim=-1)
+from tests.helpers.mapnet import MapNet
 
 
 def test_raising_the_strongest_fifth_matches_the_closed_form():
