@@ -32,6 +32,7 @@ is zero in expectation, so its spread is the yardstick of the reward's.
 
 from __future__ import annotations
 
+import json
 import sys
 
 import numpy as np
@@ -43,10 +44,12 @@ from common.bootstrap import bootstrap_statistic, percentile_interval
 from common.config import Config
 from common.geometry import normalize_points
 from common.metrics import gt_inlier_mask
+from common.models.registry import build_backbone
 from common.types import Pair
 from learner.control import shuffle_losses
 from learner.learner import Learner
 from learner.reinforce import reinforce_surrogate
+from rollout.pool import make_pool
 
 #: Groups of each binning, in order.
 BINS = {
@@ -333,11 +336,6 @@ def run(config: Config, pairs: list[Pair], estimates: int, out, title: str):
     """``rfp diagnose --what credit``: writes ``credit.json``, ``credit.md``,
     ``credit.png`` and ``credit_map.png`` (the first pair) into ``out``; returns
     the JSON path."""
-    import json
-
-    from common.models.registry import build_backbone
-    from rollout.pool import make_pool
-
     model, _ = build_backbone(config.model)
     blackbox = make_pool(config)
     try:
