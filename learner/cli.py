@@ -69,7 +69,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     ),
     "diagnose": (
         "learner.diagnose",
-        "gradient SNR per group; training vs test key points; where the reward pulls",
+        "gradient SNR; training vs test key points; reward pull; a run's shift",
         "output",
     ),
     "calibrate": (

@@ -59,8 +59,8 @@ from rollout.pool import make_pool
 
 COMMAND = "diagnose"
 HELP = (
-    "gradient SNR per parameter group; training vs test key-point distribution; "
-    "where the reward pulls key points"
+    "gradient SNR per group; training vs test key points; where the reward pulls "
+    "and where a run moved key points"
 )
 WHATS = ("snr", "keypoints", "credit", "shift")
 
@@ -288,9 +288,8 @@ def _shift(config: Config, pairs: list, weights: tuple[str, ...], out: Path) -> 
     for spec in weights:
         name, _, path = spec.rpartition("=")
         name = name or Path(path).stem
-        models[name] = build_backbone(dataclasses.replace(config.model, weights=path))[
-            0
-        ]
+        model_cfg = dataclasses.replace(config.model, weights=path)
+        models[name], _ = build_backbone(model_cfg)
     images = [im for p in pairs for im in (p.image0, p.image1)]
 
     def progress(n: int) -> None:
