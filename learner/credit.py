@@ -23,7 +23,9 @@ Groups (each image's candidates, the support training draws from):
   around the pixel (about one XFeat cell), smoothest first;
 - ``match``: the candidate's mutual nearest neighbour among the other image's
   candidates is a ground-truth inlier (``gt``), is not (``wrong``), or it has none
-  (``none``).
+  (``none``); among each image's strongest ``MATCH_CANDIDATES`` candidates, all of
+  them with ``sampling.candidates=rank`` or ``test`` (with ``image`` every pixel
+  is a candidate, and the rest are left out of this binning).
 
 The **control** reads the same draws with the losses permuted among the runs
 (``learner.control.shuffle_losses``, as ``train.shuffle_losses`` does): its pull
@@ -57,6 +59,9 @@ BINS = {
     "texture": ("smoothest 1/5", "2/5", "3/5", "4/5", "most textured 1/5"),
     "match": ("gt", "wrong", "none"),
 }
+#: The strongest candidates per image that the ``match`` binning reads (the
+#: test keeps 2000; ``sampling.candidates=rank`` draws from 3000 by default).
+MATCH_CANDIDATES = 5000
 #: Side of the window of the texture measure (pixels).
 TEXTURE_WINDOW = 9
 
@@ -84,7 +89,8 @@ def fifths(values: np.ndarray) -> np.ndarray:
 
 def candidate_labels(learner: Learner, pair: Pair) -> list[dict[str, np.ndarray]]:
     """Per image, per binning: ``(H * W,)`` group of each pixel, -1 off the
-    support training draws from (the same weights, so the same support)."""
+    support training draws from (the same weights, so the same support) and,
+    for ``match``, beyond the strongest ``MATCH_CANDIDATES``."""
     images, Ks = (pair.image0, pair.image1), (pair.K0, pair.K1)
     idx, descs, out = [], [], []
     # The mode Learner.sample draws in, whatever the caller left.
@@ -95,8 +101,13 @@ def candidate_labels(learner: Learner, pair: Pair) -> list[dict[str, np.ndarray]
             ld = log_density[0]  # (H * W,)
             keep = torch.isfinite(ld)
             flat = torch.nonzero(keep)[:, 0]  # (N,)
-            idx.append(flat)
-            descs.append(learner._describe(desc_map, flat[None], image.shape[1])[0])
+            # The match test on the strongest candidates only: with
+            # sampling.candidates=image every pixel is one, and an (N, M) MNN
+            # over all of them does not fit.
+            order = torch.argsort(ld[flat], descending=True)
+            top = flat[order[:MATCH_CANDIDATES]]
+            idx.append(top)
+            descs.append(learner._describe(desc_map, top[None], image.shape[1])[0])
             labels = {}
             for name, key in (
                 ("rank", -ld[flat].double().numpy()),
