@@ -163,3 +163,16 @@ def test_diagnose_credit_writes_its_report(tmp_path, setup):
             assert abs(mean.sum()) < 1e-6 * np.abs(mean).max()
         assert len(result["pulls"]["reward"][name]) == 2  # pairs
         assert np.asarray(result["pulls"]["reward"][name]).shape == (2, 2, len(rows))
+
+
+def test_match_binning_reads_the_strongest_candidates_when_every_pixel_is_one():
+    config = load_config(None, [*SETTINGS, "sampling.candidates=image"])
+    pair = build_dataset(config.data, "train")[0]
+    learner = Learner(config, build_backbone(config.model)[0])
+    labels = credit.candidate_labels(learner, pair)
+    with torch.no_grad():
+        ld = learner._forward(pair.image0)[0][0].numpy()
+    assert (labels[0]["rank"] >= 0).all()  # every pixel is drawn from
+    read = labels[0]["match"] >= 0
+    assert read.sum() == credit.MATCH_CANDIDATES < ld.size
+    assert ld[read].min() >= ld[~read].max()
