@@ -17,8 +17,9 @@ standardisation is shift-invariant too).
 
 Groups (each image's candidates, the support training draws from):
 
-- ``rank``: fifths of the candidates by the test procedure's score, strongest
-  first (the test keeps the strongest ``max_keypoints``);
+- ``rank``: fifths of the candidates by the training log-density, strongest
+  first (XFeat's test procedure ranks by the same score and keeps the strongest
+  ``max_keypoints``);
 - ``texture``: fifths by the grey level's standard deviation in the 9 x 9 window
   around the pixel (about one XFeat cell), smoothest first;
 - ``match``: the candidate's mutual nearest neighbour among the other image's
