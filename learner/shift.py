@@ -34,11 +34,16 @@ MEASURES = ("mass_rank", "mass_texture", "share_texture")
 
 
 @torch.no_grad()
-def _maps(model: FeatureNet, image: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+def _outputs(
+    model: FeatureNet, image: np.ndarray, max_keypoints: int | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One forward pass: the training log-scores and the test scores ``(1, H, W)``
+    and the test procedure's key points ``(N, 2)``."""
     device = next(model.parameters()).device
-    score, _ = model(detection.image_to_tensor(image, device))
+    score, desc = model(detection.image_to_tensor(image, device))
     size = image.shape[:2]
-    return model.keypoint_logits(score, size), model.detection_scores(score, size)
+    kpts = detection.detect_from_outputs(model, score, desc, size, max_keypoints).kpts
+    return model.keypoint_logits(score, size), model.detection_scores(score, size), kpts
 
 
 @torch.no_grad()
@@ -53,7 +58,7 @@ def image_shift(
     ``(H, W, 3)``, ``(5,)`` each, and ``keypoints`` ``(1,)``."""
     for m in (reference, *models.values()):
         m.eval()
-    logits0, det0 = _maps(reference, image)
+    logits0, det0, kpts0 = _outputs(reference, image, max_keypoints)
     maxima = detection.candidate_mask(det0, None)
     support = detection.strongest_mask(det0, maxima, sc.num_candidates)  # (1, H, W)
     flat = torch.nonzero(support.flatten())[:, 0]  # (N,)
@@ -69,18 +74,19 @@ def image_shift(
         ld = sampling.keypoint_log_density(logits, support, sc.freeze_spread, sc.spread)
         return ld.exp()[0][flat].double().numpy()  # (N,)
 
-    def selection(model: FeatureNet) -> tuple[np.ndarray, int]:
-        kpts = detection.detect(model, image, max_keypoints).kpts.long().cpu()
-        t = texture[kpts[:, 1].numpy(), kpts[:, 0].numpy()]
+    def selection(kpts: torch.Tensor) -> tuple[np.ndarray, int]:
+        xy = kpts.long().cpu().numpy()
+        t = texture[xy[:, 1], xy[:, 0]]
         counts = np.bincount(np.digitize(t, edges), minlength=5)
-        return counts / max(len(kpts), 1), len(kpts)
+        return counts / max(len(xy), 1), len(xy)
 
     P0 = mass(logits0)
-    share0, count0 = selection(reference)
+    share0, count0 = selection(kpts0)
     out = {}
     for name, model in models.items():
-        d = mass(_maps(model, image)[0]) - P0
-        share, count = selection(model)
+        logits, _, kpts = _outputs(model, image, max_keypoints)
+        d = mass(logits) - P0
+        share, count = selection(kpts)
         out[name] = {k: np.bincount(g, d, 5) for k, g in groups.items()}
         out[name]["share_texture"] = share - share0
         out[name]["keypoints"] = np.array([count - count0], np.float64)
