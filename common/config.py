@@ -207,7 +207,8 @@ class TrainConfig:
     train_groups: tuple[str, ...] = ()
     """Groups of the feature network that train (top-level modules, the names of
     ``learner/snr/<group>``: XFeat's block1..block5, block_fusion, keypoint_head,
-    heatmap_head); empty: all of them."""
+    heatmap_head; or a module or parameter below one by its dotted path,
+    ``heatmap_head.2.weight``); empty: all of them."""
     shuffle_losses: bool = False
     """The control run: each micro-batch's losses are permuted among its runs
     before the update (same draws, optimiser and loss values, no information on

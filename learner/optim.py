@@ -32,22 +32,38 @@ def trainable_parameters(
     model: torch.nn.Module, groups: tuple[str, ...]
 ) -> list[torch.nn.Parameter]:
     """The parameters of ``groups`` (all for an empty tuple); the others get
-    ``requires_grad = False``. A group the model does not have is an error that
-    lists those it has."""
-    names = {group_name(n) for n, _ in model.named_parameters()}
-    unknown = sorted(set(groups) - names)
+    ``requires_grad = False``. A group is a top-level module (``heatmap_head``) or
+    a module below one, named by its dotted path without the wrapper
+    (``heatmap_head.2``: the reliability head's last convolution). A group the
+    model does not have is an error that lists the top-level ones."""
+    names = [_unwrapped(n) for n, _ in model.named_parameters()]
+    unknown = [g for g in groups if not any(_within(n, g) for n in names)]
     if unknown:
+        tops = sorted({group_name(n) for n, _ in model.named_parameters()})
         raise ValueError(
             f"train.train_groups: the model has no group {unknown[0]!r}; "
-            f"groups: {', '.join(sorted(names))}"
+            f"groups: {', '.join(tops)} (or a module below one by its dotted "
+            f"path, e.g. {names[-1].rsplit('.', 1)[0]})"
         )
     out = []
-    for name, p in model.named_parameters():
-        train = not groups or group_name(name) in groups
+    for (_, p), short in zip(model.named_parameters(), names, strict=True):
+        train = not groups or any(_within(short, g) for g in groups)
         p.requires_grad_(train)
         if train:
             out.append(p)
     return out
+
+
+def _unwrapped(param_name: str, wrappers: tuple[str, ...] = ("net",)) -> str:
+    # group_name's wrapper rule: "net.heatmap_head.2.bias" -> "heatmap_head.2.bias".
+    parts = param_name.split(".")
+    while len(parts) > 1 and parts[0] in wrappers:
+        parts = parts[1:]
+    return ".".join(parts)
+
+
+def _within(short_name: str, group: str) -> bool:
+    return short_name == group or short_name.startswith(group + ".")
 
 
 def grad_norm(module: torch.nn.Module) -> float:

@@ -49,9 +49,27 @@ def test_train_groups_freeze_the_rest():
     assert in_opt == {id(p) for n, p in model.named_parameters() if n in trained}
 
 
+def test_a_dotted_group_trains_that_module_or_parameter_only():
+    model = XFeat()
+    head = model.net.heatmap_head
+    params = trainable_parameters(model, ("heatmap_head.2",))
+    assert [id(p) for p in params] == [id(head[2].weight), id(head[2].bias)]
+    params = trainable_parameters(model, ("heatmap_head.2.weight",))
+    assert [id(p) for p in params] == [id(head[2].weight)]
+    assert sum(p.requires_grad for p in model.parameters()) == 1
+    # A prefix of a name is not a module: "heatmap_head.2" must not take a
+    # "heatmap_head.20" (nor "block1" a "block10").
+    params = trainable_parameters(model, ("block1",))
+    assert {n for n, p in model.named_parameters() if p.requires_grad} == {
+        n for n in dict(model.named_parameters()) if n.startswith("net.block1.")
+    }
+
+
 def test_unknown_group_lists_the_groups():
     with pytest.raises(ValueError, match="block_fusion"):
         trainable_parameters(XFeat(), ("head",))
+    with pytest.raises(ValueError, match="'heatmap_head.9'"):
+        trainable_parameters(XFeat(), ("heatmap_head.9",))
 
 
 def test_snr_is_logged_per_trained_group():
