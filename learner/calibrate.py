@@ -45,9 +45,6 @@ from common.models.xfeat import (
     save_xfeat,
 )
 
-COMMAND = "calibrate"
-HELP = "restore a fine-tuned XFeat's reliability level (the test threshold's count)"
-
 
 @dataclass(frozen=True)
 class CalibrateConfig:

@@ -57,11 +57,6 @@ from learner.shift import measure_shift, shift_table
 from learner.snr import flat_group_grads, snr_from_samples
 from rollout.pool import make_pool
 
-COMMAND = "diagnose"
-HELP = (
-    "gradient SNR per group; training vs test key points; where the reward pulls "
-    "and where a run moved key points"
-)
 WHATS = ("snr", "keypoints", "credit", "shift")
 
 

@@ -30,9 +30,6 @@ from common import flags
 from common.bootstrap import auc_differences
 from common.metrics import scene_summary
 
-COMMAND = "compare"
-HELP = "paired bootstrap of the AUC difference of two evaluated methods"
-
 
 @dataclass(frozen=True)
 class CompareConfig:
