@@ -8,7 +8,7 @@ from collections.abc import Iterable
 import torch
 
 from common.config import TrainConfig
-from learner.snr import group_name
+from learner.snr import group_name, unwrapped_name
 
 OPTIMIZERS = ("adam", "sgd")
 
@@ -33,10 +33,11 @@ def trainable_parameters(
 ) -> list[torch.nn.Parameter]:
     """The parameters of ``groups`` (all for an empty tuple); the others get
     ``requires_grad = False``. A group is a top-level module (``heatmap_head``) or
-    a module below one, named by its dotted path without the wrapper
-    (``heatmap_head.2``: the reliability head's last convolution). A group the
-    model does not have is an error that lists the top-level ones."""
-    names = [_unwrapped(n) for n, _ in model.named_parameters()]
+    a module or parameter below one, named by its dotted path without the wrapper
+    (``heatmap_head.2``: the reliability head's last convolution;
+    ``heatmap_head.2.weight``: its weights). A group the model does not have is an
+    error that lists the top-level ones."""
+    names = [unwrapped_name(n) for n, _ in model.named_parameters()]
     unknown = [g for g in groups if not any(_within(n, g) for n in names)]
     if unknown:
         tops = sorted({group_name(n) for n, _ in model.named_parameters()})
@@ -52,14 +53,6 @@ def trainable_parameters(
         if train:
             out.append(p)
     return out
-
-
-def _unwrapped(param_name: str, wrappers: tuple[str, ...] = ("net",)) -> str:
-    # group_name's wrapper rule: "net.heatmap_head.2.bias" -> "heatmap_head.2.bias".
-    parts = param_name.split(".")
-    while len(parts) > 1 and parts[0] in wrappers:
-        parts = parts[1:]
-    return ".".join(parts)
 
 
 def _within(short_name: str, group: str) -> bool:

@@ -33,14 +33,19 @@ import numpy as np
 import torch
 
 
-def group_name(param_name: str, wrappers: tuple[str, ...] = ("net",)) -> str:
-    """The group of a parameter: the first component of its name that is not a
-    wrapper module (XFeat keeps its layers in ``net``): ``net.block1.0.layer.0
-    .weight`` -> ``block1``."""
+def unwrapped_name(param_name: str, wrappers: tuple[str, ...] = ("net",)) -> str:
+    """A parameter's name without the leading wrapper modules (XFeat keeps its
+    layers in ``net``): ``net.heatmap_head.2.bias`` -> ``heatmap_head.2.bias``."""
     parts = param_name.split(".")
     while len(parts) > 1 and parts[0] in wrappers:
         parts = parts[1:]
-    return parts[0]
+    return ".".join(parts)
+
+
+def group_name(param_name: str, wrappers: tuple[str, ...] = ("net",)) -> str:
+    """The group of a parameter: the first component of its name that is not a
+    wrapper module: ``net.block1.0.layer.0.weight`` -> ``block1``."""
+    return unwrapped_name(param_name, wrappers).split(".")[0]
 
 
 def parameter_groups(

@@ -57,12 +57,18 @@ def test_a_dotted_group_trains_that_module_or_parameter_only():
     params = trainable_parameters(model, ("heatmap_head.2.weight",))
     assert [id(p) for p in params] == [id(head[2].weight)]
     assert sum(p.requires_grad for p in model.parameters()) == 1
-    # A prefix of a name is not a module: "heatmap_head.2" must not take a
-    # "heatmap_head.20" (nor "block1" a "block10").
-    params = trainable_parameters(model, ("block1",))
-    assert {n for n, p in model.named_parameters() if p.requires_grad} == {
-        n for n in dict(model.named_parameters()) if n.startswith("net.block1.")
-    }
+
+
+def test_a_dotted_group_is_a_module_not_a_prefix_of_a_name():
+    class Net(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.head = torch.nn.Sequential(*[torch.nn.Linear(1, 1) for _ in range(21)])
+
+    model = Net()
+    trainable_parameters(model, ("head.2",))
+    trained = {n for n, p in model.named_parameters() if p.requires_grad}
+    assert trained == {"head.2.weight", "head.2.bias"}  # not head.20.*
 
 
 def test_unknown_group_lists_the_groups():

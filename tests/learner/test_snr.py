@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from learner.snr import RunningSNR, group_name, parameter_groups, snr_from_samples
+from learner.snr import (
+    RunningSNR,
+    group_name,
+    parameter_groups,
+    snr_from_samples,
+    unwrapped_name,
+)
 
 
 def test_group_name_skips_the_wrapper():
@@ -14,6 +20,8 @@ def test_group_name_skips_the_wrapper():
     assert group_name("net.keypoint_head.3.bias") == "keypoint_head"
     assert group_name("beta") == "beta"
     assert group_name("conv.weight") == "conv"
+    assert unwrapped_name("net.heatmap_head.2.bias") == "heatmap_head.2.bias"
+    assert unwrapped_name("net") == "net"
 
 
 def test_parameter_groups_leave_out_frozen_parameters():
