@@ -37,17 +37,17 @@ def trainable_parameters(
     (``heatmap_head.2``: the reliability head's last convolution;
     ``heatmap_head.2.weight``: its weights). A group the model does not have is an
     error that lists the top-level ones."""
-    names = [unwrapped_name(n) for n, _ in model.named_parameters()]
-    unknown = [g for g in groups if not any(_within(n, g) for n in names)]
+    named = [(unwrapped_name(n), p) for n, p in model.named_parameters()]
+    unknown = [g for g in groups if not any(_within(n, g) for n, _ in named)]
     if unknown:
-        tops = sorted({group_name(n) for n, _ in model.named_parameters()})
+        tops = sorted({group_name(n) for n, _ in named})
         raise ValueError(
             f"train.train_groups: the model has no group {unknown[0]!r}; "
             f"groups: {', '.join(tops)} (or a module below one by its dotted "
-            f"path, e.g. {names[-1].rsplit('.', 1)[0]})"
+            f"path, e.g. {named[-1][0].rsplit('.', 1)[0]})"
         )
     out = []
-    for (_, p), short in zip(model.named_parameters(), names, strict=True):
+    for short, p in named:
         train = not groups or any(_within(short, g) for g in groups)
         p.requires_grad_(train)
         if train:
