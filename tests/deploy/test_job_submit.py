@@ -132,8 +132,10 @@ def head(tmp_path_factory):
         yield h
     finally:
         # Stop the head this test started, and only it: its whole process group.
+        # SIGINT, as Ctrl-C would: `ray start --block` then stops its processes
+        # in about 4 s; after a SIGTERM to the group it hung past 60 s.
         try:
-            os.killpg(proc.pid, signal.SIGTERM)
+            os.killpg(proc.pid, signal.SIGINT)
             proc.wait(timeout=60)
         except (ProcessLookupError, subprocess.TimeoutExpired):
             os.killpg(proc.pid, signal.SIGKILL)

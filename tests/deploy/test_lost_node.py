@@ -206,8 +206,10 @@ class Cluster:
         for proc in (self.node, self.head):
             if proc is None:
                 continue
+            # SIGINT, as Ctrl-C would: `ray start --block` stops its processes
+            # in seconds; after a SIGTERM to the group it hung past 30 s.
             try:
-                os.killpg(proc.pid, signal.SIGTERM)
+                os.killpg(proc.pid, signal.SIGINT)
                 proc.wait(timeout=60)
             except (ProcessLookupError, subprocess.TimeoutExpired):
                 try:
