@@ -15,6 +15,11 @@ losses: a scene of pairs that RANSAC cannot solve gives losses that vary by tens
 of degrees run to run, and a noise that drowns the other scenes').
 Writes ``snr.json``, ``snr.md`` and ``snr.png`` into ``--output``.
 
+``transfer``: the same estimates on ``--pairs`` pairs of each split, training
+and validation: does the training pairs' mean gradient point where the held-out
+pairs' does (:mod:`learner.transfer`; the transfer ratio, per group and per
+training scene)? Writes ``transfer.json`` and ``transfer.md``.
+
 ``keypoints``: :func:`learner.keypoint_match.keypoint_match` on both images of
 ``--pairs`` pairs, for the configured distribution and for the cell softmax
 alone (XFeat with ``reliability=False``, the distribution an adapter without the
@@ -50,30 +55,33 @@ from common.data import build_dataset
 from common.data.errors import BadInputError
 from common.data.multi import spread_indices
 from common.models.registry import build_backbone
-from learner import credit
+from learner import credit, transfer
 from learner.keypoint_match import keypoint_match
 from learner.learner import Learner
 from learner.shift import measure_shift, shift_table
-from learner.snr import flat_group_grads, snr_from_samples
+from learner.snr import collect_grads, snr_from_samples
 from rollout.pool import make_pool
 
-WHATS = ("snr", "keypoints", "credit", "shift")
+WHATS = ("snr", "transfer", "keypoints", "credit", "shift")
 
 
 @dataclass(frozen=True)
 class DiagnoseConfig:
     what: str = "snr"
-    """Which measurement: snr, keypoints, credit or shift."""
+    """Which measurement: snr, transfer, keypoints, credit or shift."""
     config: str | None = None
     """Training YAML or preset whose run is measured."""
     overrides: tuple[str, ...] = ()
     """KEY=VALUE overrides of that training configuration, as rfp train --set."""
     split: str = "train"
-    """Pairs from the training (train) or validation (val) data."""
+    """Pairs from the training (train) or validation (val) data (transfer: both)."""
     pairs: int = 8
-    """Pairs, spread evenly over the split."""
+    """Pairs, spread evenly over the split (transfer: over each split)."""
     estimates: int = 8
-    """snr, credit: independent one-pair REINFORCE estimates per pair."""
+    """snr, transfer, credit: independent one-pair REINFORCE estimates per pair."""
+    groups: tuple[str, ...] = ()
+    """snr, transfer: modules or parameters below a group, by dotted path
+    (``heatmap_head.2.weight``), reported as groups of their own as well."""
     weights: tuple[str, ...] = ()
     """shift: weights files of the configured backbone to set against the
     configured network, each NAME=PATH or PATH (named by its file name)."""
@@ -92,39 +100,23 @@ def spread_pairs(dataset, count: int) -> list:
     return out
 
 
-def measure_snr(config: Config, pairs: list, estimates: int) -> dict:
+def measure_snr(
+    config: Config, pairs: list, estimates: int, extra: tuple[str, ...] = ()
+) -> dict:
     """Per group (and ``all``): :func:`snr_from_samples` of ``estimates`` one-pair
     REINFORCE estimates on each pair, plus the seconds per estimate."""
     model, _ = build_backbone(config.model)
     learner = Learner(config, model, "cpu")
     blackbox = make_pool(config)
-    grads: dict[str, list[list[np.ndarray]]] = {}
-    losses: list[list[float]] = []
     t0 = time.perf_counter()
     try:
-        for p, pair in enumerate(pairs):
-            for g in grads.values():
-                g.append([])
-            losses.append([])
-            for k in range(estimates):
-                samples, tasks = learner.sample([pair], [0], step=p * estimates + k)
-                results = blackbox.run(tasks)
-                losses[p] += [r.loss for r in results]
-                learner.zero_grad()
-                learner.backward(samples, results)
-                flat = flat_group_grads(learner.model)
-                flat["all"] = torch.cat(list(flat.values()))
-                for name, vec in flat.items():
-                    grads.setdefault(name, [[] for _ in range(p + 1)])
-                    grads[name][p].append(vec.float().numpy())
-            print(f"snr: pair {p + 1}/{len(pairs)}", file=sys.stderr)
+        grads, losses = collect_grads(learner, blackbox, pairs, estimates, extra)
     finally:
         blackbox.close()
     seconds = (time.perf_counter() - t0) / max(1, len(pairs) * estimates)
     out = {name: snr_from_samples(s) for name, s in grads.items()}
-    sizes = {n: int(p.numel()) for n, p in _group_sizes(learner.model).items()}
     for name in out:
-        out[name]["parameters"] = sizes.get(name, sum(sizes.values()))
+        out[name]["parameters"] = int(grads[name][0][0].size)
     per_pair = [
         {
             "noise": noise,
@@ -159,15 +151,6 @@ def scene_table(result: dict) -> str:
             f"| {share:.2f} |"
         )
     return "\n".join(lines)
-
-
-def _group_sizes(model) -> dict[str, torch.Tensor]:
-    from learner.snr import parameter_groups
-
-    return {
-        g: torch.zeros(sum(p.numel() for _, p in ps))
-        for g, ps in parameter_groups(model).items()
-    }
 
 
 def snr_table(result: dict) -> str:
@@ -252,9 +235,16 @@ def main(cfg: DiagnoseConfig) -> Path:
     out = Path(cfg.output)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.train.seed)
+    if cfg.what == "transfer":
+        pairs_a = spread_pairs(build_dataset(config.data, "train"), cfg.pairs)
+        pairs_b = spread_pairs(build_dataset(config.data, "val"), cfg.pairs)
+        meta = {"preset": cfg.config, "overrides": list(cfg.overrides)}
+        return transfer.run(
+            config, pairs_a, pairs_b, cfg.estimates, cfg.groups, out, meta
+        )
     pairs = spread_pairs(build_dataset(config.data, cfg.split), cfg.pairs)
     if cfg.what == "snr":
-        result = measure_snr(config, pairs, cfg.estimates)
+        result = measure_snr(config, pairs, cfg.estimates, cfg.groups)
         result["config"] = {"preset": cfg.config, "overrides": list(cfg.overrides)}
         result["pairs"] = [f"{p.scene}/{p.name}" for p in pairs]
         (out / "snr.json").write_text(json.dumps(result, indent=1))
@@ -308,12 +298,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     flags.add_arguments(
         parser,
         DiagnoseConfig,
-        repeat=("overrides", "weights"),
+        repeat=("overrides", "weights", "groups"),
         custom={
             "what": {"choices": WHATS, "required": True},
             "overrides": {"names": ["--set"], "metavar": "KEY=VALUE"},
             "split": {"choices": ("train", "val")},
             "weights": {"metavar": "[NAME=]PATH"},
+            "groups": {"names": ["--group"], "metavar": "DOTTED.PATH"},
         },
     )
 

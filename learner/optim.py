@@ -8,7 +8,7 @@ from collections.abc import Iterable
 import torch
 
 from common.config import TrainConfig
-from learner.snr import group_name, unwrapped_name
+from learner.snr import group_name, unwrapped_name, within_group
 
 OPTIMIZERS = ("adam", "sgd")
 
@@ -38,7 +38,7 @@ def trainable_parameters(
     ``heatmap_head.2.weight``: its weights). A group the model does not have is an
     error that lists the top-level ones."""
     named = [(unwrapped_name(n), p) for n, p in model.named_parameters()]
-    unknown = [g for g in groups if not any(_within(n, g) for n, _ in named)]
+    unknown = [g for g in groups if not any(within_group(n, g) for n, _ in named)]
     if unknown:
         tops = sorted({group_name(n) for n, _ in named})
         raise ValueError(
@@ -48,15 +48,11 @@ def trainable_parameters(
         )
     out = []
     for short, p in named:
-        train = not groups or any(_within(short, g) for g in groups)
+        train = not groups or any(within_group(short, g) for g in groups)
         p.requires_grad_(train)
         if train:
             out.append(p)
     return out
-
-
-def _within(short_name: str, group: str) -> bool:
-    return short_name == group or short_name.startswith(group + ".")
 
 
 def grad_norm(module: torch.nn.Module) -> float:

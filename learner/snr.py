@@ -27,10 +27,13 @@ Two estimators, one formula for the bias of ``||mean||^2``:
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Iterable
 
 import numpy as np
 import torch
+
+from learner.control import shuffle_losses
 
 
 def unwrapped_name(param_name: str, wrappers: tuple[str, ...] = ("net",)) -> str:
@@ -40,6 +43,13 @@ def unwrapped_name(param_name: str, wrappers: tuple[str, ...] = ("net",)) -> str
     while len(parts) > 1 and parts[0] in wrappers:
         parts = parts[1:]
     return ".".join(parts)
+
+
+def within_group(short_name: str, group: str) -> bool:
+    """Whether the unwrapped parameter name ``short_name`` lies in ``group``, a
+    top-level module or a module or parameter below one by its dotted path
+    (``heatmap_head.2`` holds ``heatmap_head.2.weight``, not ``heatmap_head.20.0``)."""
+    return short_name == group or short_name.startswith(group + ".")
 
 
 def group_name(param_name: str, wrappers: tuple[str, ...] = ("net",)) -> str:
@@ -60,11 +70,24 @@ def parameter_groups(
     return out
 
 
-def flat_group_grads(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+def flat_group_grads(
+    model: torch.nn.Module, extra: tuple[str, ...] = ()
+) -> dict[str, torch.Tensor]:
     """Each group's gradient as one flat float64 CPU vector (groups without any
-    gradient left out; a parameter without a gradient counts as zeros)."""
+    gradient left out; a parameter without a gradient counts as zeros). ``extra``:
+    dotted modules or parameters below a group (:func:`within_group`) reported as
+    groups of their own as well."""
+    base = parameter_groups(model)
+    groups = dict(base)
+    for name in extra:
+        groups[name] = [
+            (n, p)
+            for ps in base.values()
+            for n, p in ps
+            if within_group(unwrapped_name(n), name)
+        ]
     out = {}
-    for group, params in parameter_groups(model).items():
+    for group, params in groups.items():
         if all(p.grad is None for _, p in params):
             continue
         parts = [
@@ -183,3 +206,42 @@ def snr_from_samples(samples: Iterable[Iterable[np.ndarray]]) -> dict:
         "estimates_per_pair": K,
         "within_per_pair": within_per_pair,
     }
+
+
+def collect_grads(
+    learner,
+    blackbox,
+    pairs: list,
+    estimates: int,
+    extra: tuple[str, ...] = (),
+    first_step: int = 0,
+    label: str = "snr",
+) -> tuple[dict[str, list[list[np.ndarray]]], list[list[float]]]:
+    """``estimates`` one-pair REINFORCE estimates on each pair: per group (and
+    ``all``, and each of ``extra``) ``grads[group][pair][k]`` and each pair's runs'
+    losses. Estimate ``k`` of pair ``p`` draws as step ``first_step + p K + k``.
+    Under ``train.shuffle_losses`` the losses are permuted as in the control run
+    before the backward: the control's gradients, whose mean is zero."""
+    tc = learner.config.train
+    grads: dict[str, list[list[np.ndarray]]] = {}
+    losses: list[list[float]] = []
+    for p, pair in enumerate(pairs):
+        for g in grads.values():
+            g.append([])
+        losses.append([])
+        for k in range(estimates):
+            step = first_step + p * estimates + k
+            samples, tasks = learner.sample([pair], [0], step=step)
+            results = blackbox.run(tasks)
+            losses[p] += [r.loss for r in results]
+            if tc.shuffle_losses:
+                results = shuffle_losses(results, tc.seed, step, 0)
+            learner.zero_grad()
+            learner.backward(samples, results)
+            flat = flat_group_grads(learner.model, extra)
+            flat["all"] = torch.cat([v for n, v in flat.items() if n not in extra])
+            for name, vec in flat.items():
+                grads.setdefault(name, [[] for _ in range(p + 1)])
+                grads[name][p].append(vec.float().numpy())
+        print(f"{label}: pair {p + 1}/{len(pairs)}", file=sys.stderr)
+    return grads, losses

@@ -8,6 +8,7 @@ import torch
 
 from learner.snr import (
     RunningSNR,
+    flat_group_grads,
     group_name,
     parameter_groups,
     snr_from_samples,
@@ -108,3 +109,19 @@ def test_running_snr_resumes_from_its_state():
     assert resumed.steps == 6
     assert resumed.ratios() == straight.ratios()
     assert RunningSNR(0.9).ratios() == {}
+
+
+def test_flat_group_grads_reports_a_dotted_group_of_its_own():
+    # head.2 is one module of a 21-layer head: it must not take head.20's.
+    model = torch.nn.Module()
+    model.head = torch.nn.Sequential(*[torch.nn.Linear(1, 1) for _ in range(21)])
+    model.head(torch.ones(1, 1)).sum().backward()
+    flat = flat_group_grads(model, extra=("head.2", "head.20.bias"))
+    assert flat["head"].numel() == 42
+    assert torch.equal(
+        flat["head.2"],
+        torch.cat(
+            [model.head[2].weight.grad.flatten(), model.head[2].bias.grad]
+        ).double(),
+    )
+    assert torch.equal(flat["head.20.bias"], model.head[20].bias.grad.double())

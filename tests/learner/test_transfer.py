@@ -1,0 +1,116 @@
+"""The transfer ratio of ``rfp diagnose --what transfer``: hand-worked values,
+unbiasedness and interval coverage on gradients of known means, and the
+measurement end to end on real pairs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from learner.diagnose import DiagnoseConfig, main
+from learner.transfer import by_scene, pair_means, transfer
+from tests.helpers.configs import FAST
+
+
+def test_transfer_hand_worked():
+    # Training pair means 1 and 3, held-out 2 and 4 (D = 1): mean_A . mean_B =
+    # 2 * 3 = 6; ||mu_A||^2 = 4 - Var(1, 3) / 2 = 4 - 2 / 2 = 3 and
+    # ||mu_B||^2 = 9 - 2 / 2 = 8; cosine 6 / sqrt(24), ratio 6 / 3.
+    r = transfer(np.array([[1.0], [3.0]]), np.array([[2.0], [4.0]]), resamples=50)
+    assert r["cross"]["value"] == pytest.approx(6.0)
+    assert r["signal_a"]["value"] == pytest.approx(3.0)
+    assert r["signal_b"]["value"] == pytest.approx(8.0)
+    assert r["cos"]["value"] == pytest.approx(6.0 / np.sqrt(24.0))
+    assert r["ratio"]["value"] == pytest.approx(2.0)
+
+
+def test_pair_means_average_each_pairs_estimates():
+    means = pair_means([[np.array([0.0, 2.0]), np.array([2.0, 4.0])], [[5.0, 5.0]] * 3])
+    assert means == pytest.approx(np.array([[1.0, 3.0], [5.0, 5.0]]))
+
+
+def _sets(rng, mu_a, mu_b, P, between=1.0, within=4.0, K=2):
+    """Pair means of P pairs per set: each pair's true gradient is the set's mean
+    plus a spread between pairs, each estimate adds sampling noise."""
+    D = len(mu_a)
+    out = []
+    for mu in (mu_a, mu_b):
+        true = mu + np.sqrt(between) * rng.standard_normal((P, D))
+        est = true[:, None] + np.sqrt(within) * rng.standard_normal((P, K, D))
+        out.append(est.mean(axis=1))
+    return out
+
+
+def test_estimates_are_unbiased_and_intervals_cover_known_means():
+    rng = np.random.default_rng(0)
+    D = 16
+    u = np.zeros(D)
+    u[0] = 1.0
+    v = np.zeros(D)
+    v[1] = 1.0
+    # ||mu_A|| = 0.6, mu_B at 60 degrees to it: cross 0.6 * 0.5 * 0.5 = 0.15,
+    # ||mu_A||^2 = 0.36, ||mu_B||^2 = 0.25, ratio 0.15 / 0.36.
+    mu_a = 0.6 * u
+    mu_b = 0.5 * (0.5 * u + np.sqrt(0.75) * v)
+    truth = {"cross": 0.15, "signal_a": 0.36, "signal_b": 0.25}
+    reps = [
+        transfer(*_sets(rng, mu_a, mu_b, P=40), resamples=400, seed=i)
+        for i in range(120)
+    ]
+    for key, value in truth.items():
+        est = np.array([r[key]["value"] for r in reps])
+        # The mean of 120 replications within 4 of its standard errors.
+        assert abs(est.mean() - value) < 4 * est.std() / np.sqrt(len(est))
+        covered = np.mean([r[key]["low"] <= value <= r[key]["high"] for r in reps])
+        assert 0.85 <= covered <= 1.0, (key, covered)
+
+
+def test_no_transfer_when_the_held_out_mean_is_orthogonal():
+    rng = np.random.default_rng(1)
+    D = 8
+    mu_a = np.zeros(D)
+    mu_a[0] = 2.0
+    mu_b = np.zeros(D)
+    mu_b[1] = 2.0
+    r = transfer(*_sets(rng, mu_a, mu_b, P=200), resamples=500)
+    assert r["ratio"]["low"] < 0.0 < r["ratio"]["high"]
+    r = transfer(*_sets(rng, mu_a, mu_a, P=200), resamples=500)
+    assert r["ratio"]["low"] > 0.8 and r["cos"]["low"] > 0.8
+
+
+def test_by_scene_takes_each_scenes_rows_and_skips_single_pairs():
+    a = np.array([[1.0], [3.0], [10.0], [-10.0], [7.0]])
+    b = np.array([[2.0], [4.0]])
+    out = by_scene(a, ["x", "x", "y", "y", "z"], b, resamples=20)
+    assert set(out) == {"x", "y"}
+    assert out["x"]["cross"]["value"] == pytest.approx(6.0)  # the hand-worked set
+    assert out["y"]["cross"]["value"] == pytest.approx(0.0)
+
+
+def test_diagnose_transfer_writes_the_table_from_both_splits(tmp_path):
+    # Synthetic training and validation pairs, 2 estimates each; the extra
+    # group is one tensor of SuperPoint's detector head (65 biases).
+    out = tmp_path / "transfer"
+    overrides = (*FAST, "sampling.keypoint_samples=2", "data.synthetic_val_pairs=3")
+    path = main(
+        DiagnoseConfig(
+            what="transfer",
+            overrides=overrides,
+            pairs=3,
+            estimates=2,
+            groups=("convPb.bias",),
+            output=str(out),
+        )
+    )
+    result = json.loads(path.read_text())
+    assert len(result["pairs"]["train"]) == 3 and len(result["pairs"]["held_out"]) == 3
+    assert result["pairs"]["train"] != result["pairs"]["held_out"]
+    r = result["groups"]["all"]
+    assert (r["pairs_a"], r["pairs_b"]) == (3, 3)
+    for key in ("cross", "signal_a", "signal_b"):
+        assert r[key]["low"] <= r[key]["high"]
+    assert result["groups"]["convPb.bias"]["parameters"] == 65
+    assert result["groups"]["convPb"]["parameters"] == 16640 + 65
+    assert "| all | 3, 3 |" in (out / "transfer.md").read_text()
