@@ -43,13 +43,15 @@ def _sets(rng, mu_a, mu_b, P, between=1.0, within=4.0, K=2):
     return out
 
 
+def _axis(D: int, i: int, length: float = 1.0) -> np.ndarray:
+    out = np.zeros(D)
+    out[i] = length
+    return out
+
+
 def test_estimates_are_unbiased_and_intervals_cover_known_means():
     rng = np.random.default_rng(0)
-    D = 16
-    u = np.zeros(D)
-    u[0] = 1.0
-    v = np.zeros(D)
-    v[1] = 1.0
+    u, v = _axis(16, 0), _axis(16, 1)
     # ||mu_A|| = 0.6, mu_B at 60 degrees to it: cross 0.6 * 0.5 * 0.5 = 0.15,
     # ||mu_A||^2 = 0.36, ||mu_B||^2 = 0.25, ratio 0.15 / 0.36.
     mu_a = 0.6 * u
@@ -69,11 +71,7 @@ def test_estimates_are_unbiased_and_intervals_cover_known_means():
 
 def test_no_transfer_when_the_held_out_mean_is_orthogonal():
     rng = np.random.default_rng(1)
-    D = 8
-    mu_a = np.zeros(D)
-    mu_a[0] = 2.0
-    mu_b = np.zeros(D)
-    mu_b[1] = 2.0
+    mu_a, mu_b = _axis(8, 0, 2.0), _axis(8, 1, 2.0)
     r = transfer(*_sets(rng, mu_a, mu_b, P=200), resamples=500)
     assert r["ratio"]["low"] < 0.0 < r["ratio"]["high"]
     r = transfer(*_sets(rng, mu_a, mu_a, P=200), resamples=500)
