@@ -126,17 +126,25 @@ def _counts(idx: np.ndarray, n: int) -> np.ndarray:
 
 
 def by_scene(
-    means_a: np.ndarray, scenes_a: Sequence[str], means_b: np.ndarray, **kw
+    means_a: np.ndarray,
+    scenes_a: Sequence[str],
+    means_b: np.ndarray,
+    scenes_b: Sequence[str] = (),
+    **kw,
 ) -> dict[str, dict]:
     """:func:`transfer` of each training scene's pairs (those with >= 2) against
-    all held-out pairs: which scenes' gradients point where the held-out ones'
-    do."""
-    names = list(dict.fromkeys(scenes_a))
+    all held-out pairs (``train NAME``): which scenes' gradients point where the
+    held-out ones' do; with ``scenes_b``, also of all training pairs against each
+    held-out scene's (``held out NAME``): which held-out scenes they help."""
     out = {}
-    for name in names:
+    for name in dict.fromkeys(scenes_a):
         rows = [i for i, s in enumerate(scenes_a) if s == name]
         if len(rows) >= 2:
-            out[name] = transfer(means_a[rows], means_b, **kw)
+            out[f"train {name}"] = transfer(means_a[rows], means_b, **kw)
+    for name in dict.fromkeys(scenes_b):
+        rows = [i for i, s in enumerate(scenes_b) if s == name]
+        if len(rows) >= 2:
+            out[f"held out {name}"] = transfer(means_a, means_b[rows], **kw)
     return out
 
 
@@ -161,7 +169,7 @@ def transfer_table(result: dict) -> str:
     for name, r in result["groups"].items():
         lines.append(row(name, r))
     for scene, r in result.get("scenes", {}).items():
-        lines.append(row(f"{result['scene_group']}, train scene {scene}", r))
+        lines.append(row(f"{result['scene_group']}, {scene}", r))
     return "\n".join(lines)
 
 
@@ -171,10 +179,11 @@ def measure(
     pairs_b: list,
     estimates: int,
     extra: tuple[str, ...] = (),
-) -> dict:
-    """:func:`transfer` per group of the training pairs'
-    (``pairs_a``) mean gradient against the held-out pairs' (``pairs_b``), and
-    per training scene for ``all``; the draws of the two sets never overlap."""
+) -> tuple[dict, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """:func:`transfer` per group of the training pairs' (``pairs_a``) mean
+    gradient against the held-out pairs' (``pairs_b``), and per scene of either
+    for ``all`` (:func:`by_scene`); the draws of the two sets never overlap. Also
+    returns each group's pair means, ``(P, D)`` and ``(Q, D)``."""
     model, _ = build_backbone(config.model)
     learner = Learner(config, model, "cpu")
     blackbox = make_pool(config)
@@ -201,17 +210,17 @@ def measure(
     groups = {n: transfer(a, b) for n, (a, b) in means.items()}
     for n in groups:
         groups[n]["parameters"] = int(means[n][0].shape[1])
-    scenes = [p.scene for p in pairs_a]
+    scenes_a, scenes_b = [p.scene for p in pairs_a], [p.scene for p in pairs_b]
     return {
         "groups": groups,
         "scene_group": "all",
-        "scenes": by_scene(means["all"][0], scenes, means["all"][1]),
+        "scenes": by_scene(means["all"][0], scenes_a, means["all"][1], scenes_b),
         "loss_mean": {
             "train": float(np.mean(sum(la, []))),
             "held_out": float(np.mean(sum(lb, []))),
         },
         "seconds_per_estimate": seconds,
-    }
+    }, means
 
 
 def run(
@@ -223,9 +232,17 @@ def run(
     out: Path,
     meta: dict,
 ) -> Path:
-    """``rfp diagnose --what transfer``: writes ``transfer.json`` and
-    ``transfer.md`` into ``out``; returns the JSON path."""
-    result = measure(config, pairs_a, pairs_b, estimates, extra)
+    """``rfp diagnose --what transfer``: writes ``transfer.json``,
+    ``transfer.md`` and the pair means (``transfer_means.npz``: ``GROUP/train``,
+    ``GROUP/held_out``, rows in the order of the JSON's pairs, for other splits of
+    the pairs afterwards) into ``out``; returns the JSON path."""
+    result, means = measure(config, pairs_a, pairs_b, estimates, extra)
+    arrays = {
+        f"{n}/{side}": m
+        for n, ab in means.items()
+        for side, m in zip(("train", "held_out"), ab, strict=True)
+    }
+    np.savez_compressed(out / "transfer_means.npz", **arrays)
     result["config"] = meta
     result["pairs"] = {
         "train": [f"{p.scene}/{p.name}" for p in pairs_a],

@@ -81,10 +81,12 @@ def test_no_transfer_when_the_held_out_mean_is_orthogonal():
 def test_by_scene_takes_each_scenes_rows_and_skips_single_pairs():
     a = np.array([[1.0], [3.0], [10.0], [-10.0], [7.0]])
     b = np.array([[2.0], [4.0]])
-    out = by_scene(a, ["x", "x", "y", "y", "z"], b, resamples=20)
-    assert set(out) == {"x", "y"}
-    assert out["x"]["cross"]["value"] == pytest.approx(6.0)  # the hand-worked set
-    assert out["y"]["cross"]["value"] == pytest.approx(0.0)
+    out = by_scene(a, ["x", "x", "y", "y", "z"], b, ["u", "u"], resamples=20)
+    assert set(out) == {"train x", "train y", "held out u"}
+    assert out["train x"]["cross"]["value"] == pytest.approx(6.0)  # hand-worked
+    assert out["train y"]["cross"]["value"] == pytest.approx(0.0)
+    # All five training pairs (mean 2.2) against both held-out ones (mean 3).
+    assert out["held out u"]["cross"]["value"] == pytest.approx(6.6)
 
 
 def test_diagnose_transfer_writes_the_table_from_both_splits(tmp_path):
@@ -112,3 +114,8 @@ def test_diagnose_transfer_writes_the_table_from_both_splits(tmp_path):
     assert result["groups"]["convPb.bias"]["parameters"] == 65
     assert result["groups"]["convPb"]["parameters"] == 16640 + 65
     assert "| all | 3, 3 |" in (out / "transfer.md").read_text()
+    # The saved pair means give the table's numbers again.
+    means = np.load(out / "transfer_means.npz")
+    again = transfer(means["all/train"], means["all/held_out"], resamples=10)
+    assert again["cross"]["value"] == pytest.approx(r["cross"]["value"])
+    assert means["convPb.bias/train"].shape == (3, 65)
