@@ -115,6 +115,9 @@ def transfer(
             "finite_draws": int(len(draws)),
         }
     out["pairs_a"], out["pairs_b"] = P, Q
+    # tr Var(x_p), ddof 1: one pair's noise around the mean (sampling and the
+    # spread between pairs); noise / ||mu||^2 pairs make the mean stand out.
+    out["noise_a"], out["noise_b"] = spread[0] * P / (P - 1), spread[1] * Q / (Q - 1)
     return out
 
 
@@ -149,21 +152,32 @@ def by_scene(
 
 
 def transfer_table(result: dict) -> str:
-    """Markdown: per group (and per training scene of ``all``), each estimate with
-    its interval."""
+    """Markdown: per group (and per scene of ``all``), each estimate with its
+    interval, and one pair's noise. The ratio and cosine divide by the signals:
+    where a signal's interval reaches 0 they are shown as not resolved."""
     keys = ("ratio", "cos", "cross", "signal_a", "signal_b")
     head = (
         "| group | pairs (train, held out) | transfer ratio | cosine "
-        "| mu_A . mu_B | ||mu_A||^2 | ||mu_B||^2 |"
+        "| mu_A . mu_B | ||mu_A||^2 | ||mu_B||^2 | noise per pair (train, held out) |"
     )
-    lines = [head, "|---" * 7 + "|"]
+    lines = [head, "|---" * 8 + "|"]
+
+    def cell(r, k):
+        resolved = {
+            "ratio": r["signal_a"]["low"] > 0,
+            "cos": r["signal_a"]["low"] > 0 and r["signal_b"]["low"] > 0,
+        }
+        if not resolved.get(k, True):
+            return "not resolved"
+        return f"{r[k]['value']:.3g} [{r[k]['low']:.3g}, {r[k]['high']:.3g}]"
 
     def row(name, r):
-        cells = [
-            f"{r[k]['value']:.3g} [{r[k]['low']:.3g}, {r[k]['high']:.3g}]" for k in keys
-        ]
+        cells = [cell(r, k) for k in keys]
+        noise = f"{r['noise_a']:.3g}, {r['noise_b']:.3g}"
         return (
-            f"| {name} | {r['pairs_a']}, {r['pairs_b']} | " + " | ".join(cells) + " |"
+            f"| {name} | {r['pairs_a']}, {r['pairs_b']} | "
+            + " | ".join(cells)
+            + f" | {noise} |"
         )
 
     for name, r in result["groups"].items():

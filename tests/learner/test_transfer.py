@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from learner.diagnose import DiagnoseConfig, main
-from learner.transfer import by_scene, pair_means, transfer
+from learner.transfer import by_scene, pair_means, transfer, transfer_table
 from tests.helpers.configs import FAST
 
 
@@ -24,6 +24,8 @@ def test_transfer_hand_worked():
     assert r["signal_b"]["value"] == pytest.approx(8.0)
     assert r["cos"]["value"] == pytest.approx(6.0 / np.sqrt(24.0))
     assert r["ratio"]["value"] == pytest.approx(2.0)
+    # Var(1, 3) = Var(2, 4) = 2 (ddof 1).
+    assert (r["noise_a"], r["noise_b"]) == pytest.approx((2.0, 2.0))
 
 
 def test_pair_means_average_each_pairs_estimates():
@@ -114,8 +116,36 @@ def test_diagnose_transfer_writes_the_table_from_both_splits(tmp_path):
     assert result["groups"]["convPb.bias"]["parameters"] == 65
     assert result["groups"]["convPb"]["parameters"] == 16640 + 65
     assert "| all | 3, 3 |" in (out / "transfer.md").read_text()
+    table = transfer_table(result).splitlines()
+    (row,) = [line for line in table if line.startswith("| all |")]
+    assert row.endswith(f"| {r['noise_a']:.3g}, {r['noise_b']:.3g} |")
     # The saved pair means give the table's numbers again.
     means = np.load(out / "transfer_means.npz")
     again = transfer(means["all/train"], means["all/held_out"], resamples=10)
     assert again["cross"]["value"] == pytest.approx(r["cross"]["value"])
     assert means["convPb.bias/train"].shape == (3, 65)
+
+
+def test_table_leaves_ratio_and_cosine_out_while_a_signal_is_unresolved():
+    def est(v, lo, hi):
+        return {"value": v, "low": lo, "high": hi}
+
+    r = {
+        "cross": est(1.0, -1.0, 3.0),
+        "signal_a": est(2.0, -1.0, 5.0),
+        "signal_b": est(4.0, 1.0, 7.0),
+        "cos": est(0.35, -1.0, 2.0),
+        "ratio": est(0.5, -1.0, 2.0),
+        "pairs_a": 5,
+        "pairs_b": 6,
+        "noise_a": 10.0,
+        "noise_b": 20.0,
+    }
+    row = transfer_table({"groups": {"g": r}}).splitlines()[2]
+    assert row == (
+        "| g | 5, 6 | not resolved | not resolved | 1 [-1, 3] | 2 [-1, 5] "
+        "| 4 [1, 7] | 10, 20 |"
+    )
+    r["signal_a"] = est(2.0, 0.5, 5.0)
+    row = transfer_table({"groups": {"g": r}}).splitlines()[2]
+    assert row.startswith("| g | 5, 6 | 0.5 [-1, 2] | 0.35 [-1, 2] |")
