@@ -18,7 +18,8 @@ Writes ``snr.json``, ``snr.md`` and ``snr.png`` into ``--output``.
 ``transfer``: the same estimates on ``--pairs`` pairs of each split, training
 and validation: does the training pairs' mean gradient point where the held-out
 pairs' does (:mod:`learner.transfer`; the transfer ratio, per group and per
-training scene)? Writes ``transfer.json`` and ``transfer.md``.
+scene of either split)? Writes ``transfer.json``, ``transfer.md`` and the pairs'
+mean gradients, ``transfer_means.npz``.
 
 ``keypoints``: :func:`learner.keypoint_match.keypoint_match` on both images of
 ``--pairs`` pairs, for the configured distribution and for the cell softmax

@@ -86,6 +86,12 @@ def flat_group_grads(
             for n, p in ps
             if within_group(unwrapped_name(n), name)
         ]
+        if not groups[name]:
+            raise ValueError(
+                f"group {name!r}: no trained parameter of the model lies in it; "
+                f"trained groups: {', '.join(base)} (or a module or parameter "
+                "below one by its dotted path)"
+            )
     out = {}
     for group, params in groups.items():
         if all(p.grad is None for _, p in params):

@@ -125,3 +125,9 @@ def test_flat_group_grads_reports_a_dotted_group_of_its_own():
         ).double(),
     )
     assert torch.equal(flat["head.20.bias"], model.head[20].bias.grad.double())
+    # A group with no trained parameter in it is an error that names it.
+    model.head[5].weight.requires_grad_(False)
+    with pytest.raises(ValueError, match="'head.5.weight'.*trained groups: head"):
+        flat_group_grads(model, extra=("head.5.weight",))
+    with pytest.raises(ValueError, match="'heads'"):
+        flat_group_grads(model, extra=("heads",))
