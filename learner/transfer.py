@@ -158,7 +158,7 @@ def transfer_table(result: dict) -> str:
     keys = ("ratio", "cos", "cross", "signal_a", "signal_b")
     head = (
         "| group | pairs (train, held out) | transfer ratio | cosine "
-        "| mu_A . mu_B | ||mu_A||^2 | ||mu_B||^2 | noise per pair (train, held out) |"
+        "| mu_A . mu_B | mu_A . mu_A | mu_B . mu_B | noise per pair (train, held out) |"
     )
     lines = [head, "|---" * 8 + "|"]
 
