@@ -222,12 +222,15 @@ def collect_grads(
     extra: tuple[str, ...] = (),
     first_step: int = 0,
     label: str = "snr",
+    means_only: bool = False,
 ) -> tuple[dict[str, list[list[np.ndarray]]], list[list[float]]]:
     """``estimates`` one-pair REINFORCE estimates on each pair: per group (and
     ``all``, and each of ``extra``) ``grads[group][pair][k]`` and each pair's runs'
     losses. Estimate ``k`` of pair ``p`` draws as step ``first_step + p K + k``.
     Under ``train.shuffle_losses`` the losses are permuted as in the control run
-    before the backward: the control's gradients, whose mean is zero."""
+    before the backward: the control's gradients, whose mean is zero.
+    ``means_only``: keep each pair's mean alone (``grads[group][pair] ==
+    [mean]``), ``K`` times less memory."""
     tc = learner.config.train
     grads: dict[str, list[list[np.ndarray]]] = {}
     losses: list[list[float]] = []
@@ -248,6 +251,11 @@ def collect_grads(
             flat["all"] = torch.cat([v for n, v in flat.items() if n not in extra])
             for name, vec in flat.items():
                 grads.setdefault(name, [[] for _ in range(p + 1)])
-                grads[name][p].append(vec.float().numpy())
+                if means_only and grads[name][p]:
+                    grads[name][p][0] += vec.numpy() / estimates
+                elif means_only:
+                    grads[name][p].append(vec.numpy() / estimates)
+                else:
+                    grads[name][p].append(vec.float().numpy())
         print(f"{label}: pair {p + 1}/{len(pairs)}", file=sys.stderr)
     return grads, losses

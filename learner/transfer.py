@@ -20,7 +20,10 @@ From ``K`` estimates on each pair, only the pairs' mean gradients ``x_p`` enter:
   spread between pairs counts as noise and ``mu`` is the population's mean).
 
 Intervals: a bootstrap over pairs, each set resampled on its own, computed from
-the pairs' Gram matrices (so a resample costs ``P^2``, not ``P D``).
+the pairs' Gram matrices (so a resample costs ``P^2``, not ``P D``). They are
+conservative where the noise dominates, as a resampled product carries the noise
+of both plug-in means (98-100 % coverage in the tests' simulations). Memory: the
+pairs' means, ``(P + Q) D`` float64 per group and again for ``all``.
 """
 
 from __future__ import annotations
@@ -204,7 +207,13 @@ def measure(
     t0 = time.perf_counter()
     try:
         ga, la = collect_grads(
-            learner, blackbox, pairs_a, estimates, extra, label="transfer, train"
+            learner,
+            blackbox,
+            pairs_a,
+            estimates,
+            extra,
+            label="transfer, train",
+            means_only=True,
         )
         gb, lb = collect_grads(
             learner,
@@ -214,6 +223,7 @@ def measure(
             extra,
             first_step=len(pairs_a) * estimates,
             label="transfer, held out",
+            means_only=True,
         )
     finally:
         blackbox.close()

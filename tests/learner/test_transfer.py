@@ -8,9 +8,16 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
+from common.config import load_config
+from common.data import build_dataset
+from common.models.registry import build_backbone
 from learner.diagnose import DiagnoseConfig, main
+from learner.learner import Learner
+from learner.snr import collect_grads
 from learner.transfer import by_scene, pair_means, transfer, transfer_table
+from rollout.pool import make_pool
 from tests.helpers.configs import FAST
 
 
@@ -149,3 +156,29 @@ def test_table_leaves_ratio_and_cosine_out_while_a_signal_is_unresolved():
     r["signal_a"] = est(2.0, 0.5, 5.0)
     row = transfer_table({"groups": {"g": r}}).splitlines()[2]
     assert row.startswith("| g | 5, 6 | 0.5 [-1, 2] | 0.35 [-1, 2] |")
+
+
+def test_means_only_keeps_the_mean_of_the_same_estimates():
+    # The same network (SuperPoint's random weights, seeded) and draws both ways.
+    overrides = [*FAST, "sampling.keypoint_samples=2", "train.train_groups=[convPb]"]
+    config = load_config(None, overrides)
+    pairs = [build_dataset(config.data, "train")[i] for i in range(2)]
+    out = []
+    for means_only in (False, True):
+        torch.manual_seed(0)
+        model, _ = build_backbone(config.model)
+        learner = Learner(config, model, "cpu")
+        blackbox = make_pool(config)
+        try:
+            grads, _ = collect_grads(
+                learner, blackbox, pairs, 2, ("convPb.bias",), means_only=means_only
+            )
+        finally:
+            blackbox.close()
+        out.append(grads)
+    full, means = out
+    assert all(len(row) == 1 for row in means["all"])
+    for group in ("all", "convPb.bias"):
+        expect = pair_means(full[group])
+        assert np.abs(expect).max() > 0
+        assert pair_means(means[group]) == pytest.approx(expect, rel=1e-5, abs=1e-9)
