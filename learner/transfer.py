@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.bootstrap import percentile_interval
 from common.config import Config
 from common.models.registry import build_backbone
 from learner.learner import Learner
@@ -108,9 +109,7 @@ def transfer(
     out = {}
     for key, value in point.items():
         draws = boot[key][np.isfinite(boot[key])]
-        lo, hi = (
-            np.percentile(draws, [2.5, 97.5]) if len(draws) else (math.nan, math.nan)
-        )
+        lo, hi = percentile_interval(draws) if len(draws) else (math.nan, math.nan)
         out[key] = {
             "value": float(value[0]),
             "low": float(lo),
