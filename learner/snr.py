@@ -232,6 +232,8 @@ def collect_grads(
     ``means_only``: keep each pair's mean alone (``grads[group][pair] ==
     [mean]``), ``K`` times less memory."""
     tc = learner.config.train
+    # "all" is the model's own groups: an extra may name one of them again.
+    tops = list(parameter_groups(learner.model))
     grads: dict[str, list[list[np.ndarray]]] = {}
     losses: list[list[float]] = []
     for p, pair in enumerate(pairs):
@@ -248,7 +250,7 @@ def collect_grads(
             learner.zero_grad()
             learner.backward(samples, results)
             flat = flat_group_grads(learner.model, extra)
-            flat["all"] = torch.cat([v for n, v in flat.items() if n not in extra])
+            flat["all"] = torch.cat([flat[n] for n in tops if n in flat])
             for name, vec in flat.items():
                 grads.setdefault(name, [[] for _ in range(p + 1)])
                 if means_only and grads[name][p]:

@@ -170,14 +170,18 @@ def test_means_only_keeps_the_mean_of_the_same_estimates():
         learner = Learner(config, model, "cpu")
         blackbox = make_pool(config)
         try:
+            # convPb named again as an extra: "all" must still hold it once.
+            extra = ("convPb.bias", "convPb")
             grads, _ = collect_grads(
-                learner, blackbox, pairs, 2, ("convPb.bias",), means_only=means_only
+                learner, blackbox, pairs, 2, extra, means_only=means_only
             )
         finally:
             blackbox.close()
         out.append(grads)
     full, means = out
     assert all(len(row) == 1 for row in means["all"])
+    # Only convPb trains: "all" is its weights and biases, once.
+    assert pair_means(means["all"]).shape == (2, 16640 + 65)
     for group in ("all", "convPb.bias"):
         expect = pair_means(full[group])
         assert np.abs(expect).max() > 0
