@@ -227,7 +227,7 @@ def measure(
     finally:
         blackbox.close()
     seconds = (time.perf_counter() - t0) / max(
-        1, (len(ga["all"]) + len(gb["all"])) * estimates
+        1, (len(pairs_a) + len(pairs_b)) * estimates
     )
     means = {n: (pair_means(ga[n]), pair_means(gb[n])) for n in ga}
     groups = {n: transfer(a, b) for n, (a, b) in means.items()}
