@@ -69,8 +69,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     ),
     "diagnose": (
         "learner.diagnose",
-        "gradient SNR; its transfer to held-out pairs; training vs test key points; "
-        "reward pull; a run's shift",
+        "gradient SNR; its transfer to held-out pairs; the reward's noise by source; "
+        "training vs test key points; reward pull; a run's shift",
         "output",
     ),
     "calibrate": (

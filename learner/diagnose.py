@@ -21,6 +21,12 @@ pairs' does (:mod:`learner.transfer`; the transfer ratio, per group and per
 scene of either split)? Writes ``transfer.json``, ``transfer.md`` and the pairs'
 mean gradients, ``transfer_means.npz``.
 
+``reward``: where the noise of the reward itself comes from: on ``--pairs``
+pairs, ``--estimates`` one-step samples each, every black-box task run
+``--repeats`` times; the variance of one run's loss split into the key-point
+draw, the match draw and RANSAC (:mod:`learner.reward_noise`). Writes
+``reward.json`` and ``reward.md``.
+
 ``keypoints``: :func:`learner.keypoint_match.keypoint_match` on both images of
 ``--pairs`` pairs, for the configured distribution and for the cell softmax
 alone (XFeat with ``reliability=False``, the distribution an adapter without the
@@ -56,20 +62,20 @@ from common.data import build_dataset
 from common.data.errors import BadInputError
 from common.data.multi import spread_indices
 from common.models.registry import build_backbone
-from learner import credit, transfer
+from learner import credit, reward_noise, transfer
 from learner.keypoint_match import keypoint_match
 from learner.learner import Learner
 from learner.shift import measure_shift, shift_table
 from learner.snr import collect_grads, snr_from_samples
 from rollout.pool import make_pool
 
-WHATS = ("snr", "transfer", "keypoints", "credit", "shift")
+WHATS = ("snr", "transfer", "reward", "keypoints", "credit", "shift")
 
 
 @dataclass(frozen=True)
 class DiagnoseConfig:
     what: str = "snr"
-    """Which measurement: snr, transfer, keypoints, credit or shift."""
+    """Which measurement: snr, transfer, reward, keypoints, credit or shift."""
     config: str | None = None
     """Training YAML or preset whose run is measured."""
     overrides: tuple[str, ...] = ()
@@ -79,7 +85,10 @@ class DiagnoseConfig:
     pairs: int = 8
     """Pairs, spread evenly over the split (transfer: over each split)."""
     estimates: int = 8
-    """snr, transfer, credit: independent one-pair REINFORCE estimates per pair."""
+    """snr, transfer, credit: independent one-pair REINFORCE estimates per pair;
+    reward: one-step samples per pair."""
+    repeats: int = 4
+    """reward: black-box runs of each sampled match set (RANSAC's seeds)."""
     groups: tuple[str, ...] = ()
     """snr, transfer: modules or parameters below a group, by dotted path
     (``heatmap_head.2.weight``), reported as groups of their own as well."""
@@ -256,6 +265,11 @@ def main(cfg: DiagnoseConfig) -> Path:
         return out / "snr.json"
     if cfg.what == "shift":
         return _shift(config, pairs, cfg.weights, out)
+    if cfg.what == "reward":
+        meta = {"preset": cfg.config, "overrides": list(cfg.overrides)}
+        return reward_noise.run(
+            config, {cfg.split: pairs}, cfg.estimates, cfg.repeats, out, meta
+        )
     if cfg.what == "credit":
         return credit.run(config, pairs, cfg.estimates, out, " ".join(cfg.overrides))
     result = measure_keypoints(config, pairs)
