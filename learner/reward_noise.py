@@ -75,8 +75,9 @@ def pooled(comp: dict[str, np.ndarray], M: int, resamples: int = 2000) -> dict:
     """Means over pairs of each component, each one's share of a single run's
     variance, and ``ransac_in_kpt_mean``: RANSAC's share ``(se2 / M) / kpt_mean``
     of the key-point term's loss variance (what a RANSAC without randomness would
-    remove from it). Each ``{"value", "low", "high"}``, a percentile bootstrap over
-    pairs (95 %)."""
+    remove from it). Shares are ratios of the means, so a pair weighs by its
+    variance, as its noise does in a gradient summed over pairs. Each ``{"value",
+    "low", "high"}``, a percentile bootstrap over pairs (95 %)."""
     P = len(comp["ransac"])
     rows = np.stack([comp[k] for k in (*COMPONENTS, "kpt_mean")], 1)  # (P, 4)
     rng = np.random.default_rng(0)
@@ -116,14 +117,16 @@ def measure(
     """Per pair, ``estimates`` one-step samples (``n_X`` key-point x ``n_M`` match
     draws) and each task's black box ``repeats`` times; losses capped as in
     training (``sampling.loss_cap``). Sample ``e`` of pair ``p`` draws as step
-    ``first_step + p E + e``. Returns ``losses`` ``(P, E n_X, n_M, R)``
-    and the seconds spent drawing and in the black box."""
+    ``first_step + p E + e``. Returns ``losses``, ``err_R`` and ``err_t`` (the
+    rotation and translation-direction errors, degrees, capped as the loss), each
+    ``(P, E n_X, n_M, R)``, and the seconds spent drawing and in the black box."""
     sc = config.sampling
     nX, nM = sc.keypoint_samples, sc.match_samples
     model, _ = build_backbone(config.model)
     learner = Learner(config, model, "cpu")
     blackbox = make_pool(config)
-    out = np.zeros((len(pairs), estimates * nX, nM, repeats))
+    shape = (len(pairs), estimates * nX, nM, repeats)
+    out = {k: np.zeros(shape) for k in ("losses", "err_R", "err_t")}
     t_draw = t_box = 0.0
     try:
         for p, pair in enumerate(pairs):
@@ -142,18 +145,21 @@ def measure(
                 results = blackbox.run(reps)  # in task order: repeat-major
                 t_box += time.perf_counter() - t1
                 t_draw += t1 - t0
-                losses = np.array([res.loss for res in results])
-                # (R, n_X n_M) -> (n_X, n_M, R); run_id = x n_M + m
-                losses = losses.reshape(repeats, nX, nM).transpose(1, 2, 0)
-                out[p, e * nX : (e + 1) * nX] = losses
+                for key, arr in out.items():
+                    name = "loss" if key == "losses" else key
+                    v = np.array([getattr(res, name) for res in results])
+                    # (R, n_X n_M) -> (n_X, n_M, R); run_id = x n_M + m
+                    v = v.reshape(repeats, nX, nM).transpose(1, 2, 0)
+                    arr[p, e * nX : (e + 1) * nX] = v
             print(f"reward: pair {p + 1}/{len(pairs)}", file=sys.stderr)
     finally:
         blackbox.close()
     if sc.loss_cap is not None:
-        out = np.minimum(out, sc.loss_cap)
+        # The errors too: the loss is linear in max(e_R, e_t) below the cap.
+        out = {k: np.minimum(v, sc.loss_cap) for k, v in out.items()}
     samples = max(1, len(pairs) * estimates)
     return {
-        "losses": out,
+        **out,
         "seconds_per_sample": t_draw / samples,
         "seconds_per_run": t_box / (samples * nX * nM * repeats),
     }
@@ -176,7 +182,8 @@ def _fmt(v: dict, digits: str = ".3g") -> str:
 
 def reward_table(result: dict) -> str:
     """Per split and scene: the components (squared degrees), the shares of a single
-    run's variance and RANSAC's share of the key-point term's loss variance."""
+    run's variance and RANSAC's share of the key-point term's loss variance; then
+    the same for the split's rotation and translation errors alone."""
     lines = [
         "| pairs | n | key-point draw | match draw | RANSAC | share key points "
         "| share matches | share RANSAC | RANSAC in the key-point term |",
@@ -185,6 +192,10 @@ def reward_table(result: dict) -> str:
     for split, res in result["splits"].items():
         rows = [(split, res["pairs"], res["pooled"])]
         rows += [(f"{split} {s}", r["pairs"], r) for s, r in res["scenes"].items()]
+        rows += [
+            (f"{split}, {name} error", res["pairs"], r)
+            for name, r in res["errors"].items()
+        ]
         for name, n, r in rows:
             cells = [_fmt(r[k]) for k in COMPONENTS]
             cells += [_fmt(r[f"share_{k}"], ".2f") for k in COMPONENTS]
@@ -221,6 +232,11 @@ def run(
             "pairs": len(pairs),
             "pooled": pooled(comp, M),
             "scenes": scene_rows(comp, scenes, M),
+            # Which error carries RANSAC's part: the loss is max(e_R, e_t).
+            "errors": {
+                name: pooled(variance_components(m[key]), M)
+                for name, key in (("rotation", "err_R"), ("translation", "err_t"))
+            },
             "loss_mean": float(m["losses"].mean()),
             "seconds_per_sample": m["seconds_per_sample"],
             "seconds_per_run": m["seconds_per_run"],

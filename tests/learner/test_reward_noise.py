@@ -85,9 +85,10 @@ def test_repeat_zero_is_trainings_run_and_the_cap_holds(tmp_path):
     config = load_config(None, overrides)
     pairs = spread_pairs(build_dataset(config.data, "train"), 2)
     torch.manual_seed(0)
-    got = measure(config, pairs, estimates=1, repeats=3, first_step=5)["losses"]
+    m = measure(config, pairs, estimates=1, repeats=3, first_step=5)
+    got = m["losses"]
     assert got.shape == (2, 2, config.sampling.match_samples, 3)
-    assert got.max() <= 30.0
+    assert got.max() <= 30.0 and max(m["err_R"].max(), m["err_t"].max()) <= 30.0
     # Training's own runs of the same steps (their order and draws; these easy
     # pairs give every RANSAC seed one loss, so the seed is repeat_seed's test).
     # A learner and black box of their own.
@@ -96,9 +97,10 @@ def test_repeat_zero_is_trainings_run_and_the_cap_holds(tmp_path):
     learner, box = Learner(config, model, "cpu"), make_pool(config)
     for p, pair in enumerate(pairs):
         _, tasks = learner.sample([pair], [0], graph=False, step=5 + p)
-        losses = sorted((r.run_id, r.loss) for r in box.run(tasks))
-        want = np.minimum([loss for _, loss in losses], 30.0)
-        np.testing.assert_allclose(got[p, :, :, 0].reshape(-1), want)
+        results = sorted(box.run(tasks), key=lambda r: r.run_id)
+        for key, name in (("losses", "loss"), ("err_R", "err_R"), ("err_t", "err_t")):
+            want = np.minimum([getattr(r, name) for r in results], 30.0)
+            np.testing.assert_allclose(m[key][p, :, :, 0].reshape(-1), want)
     box.close()
 
 
@@ -119,4 +121,6 @@ def test_diagnose_reward_writes_the_table(tmp_path):
     assert split["pairs"] == 3 and len(split["per_pair"]) == 3
     mean = np.mean([row["ransac"] for row in split["per_pair"]])
     assert split["pooled"]["ransac"]["value"] == pytest.approx(mean)
-    assert "| train | 3 |" in (out / "reward.md").read_text()
+    table = (out / "reward.md").read_text()
+    assert "| train | 3 |" in table and "| train, translation error | 3 |" in table
+    assert set(split["errors"]) == {"rotation", "translation"}
