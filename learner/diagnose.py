@@ -64,10 +64,9 @@ from common.data.multi import spread_indices
 from common.models.registry import build_backbone
 from learner import credit, reward_noise, transfer
 from learner.keypoint_match import keypoint_match
-from learner.learner import Learner
+from learner.measuring import measuring
 from learner.shift import measure_shift, shift_table
 from learner.snr import collect_grads, snr_from_samples
-from rollout.pool import make_pool
 
 WHATS = ("snr", "transfer", "reward", "keypoints", "credit", "shift")
 
@@ -115,14 +114,9 @@ def measure_snr(
 ) -> dict:
     """Per group (and ``all``): :func:`snr_from_samples` of ``estimates`` one-pair
     REINFORCE estimates on each pair, plus the seconds per estimate."""
-    model, _ = build_backbone(config.model)
-    learner = Learner(config, model, "cpu")
-    blackbox = make_pool(config)
     t0 = time.perf_counter()
-    try:
+    with measuring(config) as (learner, blackbox):
         grads, losses = collect_grads(learner, blackbox, pairs, estimates, extra)
-    finally:
-        blackbox.close()
     seconds = (time.perf_counter() - t0) / max(1, len(pairs) * estimates)
     out = {name: snr_from_samples(s) for name, s in grads.items()}
     for name in out:

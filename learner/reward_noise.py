@@ -33,10 +33,8 @@ import numpy as np
 
 from common.bootstrap import percentile_interval
 from common.config import Config
-from common.models.registry import build_backbone
 from common.types import RolloutTask
-from learner.learner import Learner
-from rollout.pool import make_pool
+from learner.measuring import measuring
 
 COMPONENTS = ("keypoints", "matches", "ransac")
 
@@ -122,13 +120,10 @@ def measure(
     ``(P, E n_X, n_M, R)``, and the seconds spent drawing and in the black box."""
     sc = config.sampling
     nX, nM = sc.keypoint_samples, sc.match_samples
-    model, _ = build_backbone(config.model)
-    learner = Learner(config, model, "cpu")
-    blackbox = make_pool(config)
     shape = (len(pairs), estimates * nX, nM, repeats)
     out = {k: np.zeros(shape) for k in ("losses", "err_R", "err_t")}
     t_draw = t_box = 0.0
-    try:
+    with measuring(config) as (learner, blackbox):
         for p, pair in enumerate(pairs):
             for e in range(estimates):
                 t0 = time.perf_counter()
@@ -152,8 +147,6 @@ def measure(
                     v = v.reshape(repeats, nX, nM).transpose(1, 2, 0)
                     arr[p, e * nX : (e + 1) * nX] = v
             print(f"reward: pair {p + 1}/{len(pairs)}", file=sys.stderr)
-    finally:
-        blackbox.close()
     if sc.loss_cap is not None:
         # The errors too: the loss is linear in max(e_R, e_t) below the cap.
         out = {k: np.minimum(v, sc.loss_cap) for k, v in out.items()}

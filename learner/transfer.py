@@ -38,10 +38,8 @@ import numpy as np
 
 from common.bootstrap import percentile_interval
 from common.config import Config
-from common.models.registry import build_backbone
-from learner.learner import Learner
+from learner.measuring import measuring
 from learner.snr import collect_grads
-from rollout.pool import make_pool
 
 
 def pair_means(samples: Iterable[Iterable[np.ndarray]]) -> np.ndarray:
@@ -200,11 +198,8 @@ def measure(
     gradient against the held-out pairs' (``pairs_b``), and per scene of either
     for ``all`` (:func:`by_scene`); the draws of the two sets never overlap. Also
     returns each group's pair means, ``(P, D)`` and ``(Q, D)``."""
-    model, _ = build_backbone(config.model)
-    learner = Learner(config, model, "cpu")
-    blackbox = make_pool(config)
     t0 = time.perf_counter()
-    try:
+    with measuring(config) as (learner, blackbox):
         ga, la = collect_grads(
             learner,
             blackbox,
@@ -224,8 +219,6 @@ def measure(
             label="transfer, held out",
             means_only=True,
         )
-    finally:
-        blackbox.close()
     seconds = (time.perf_counter() - t0) / max(
         1, (len(pairs_a) + len(pairs_b)) * estimates
     )
