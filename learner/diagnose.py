@@ -88,6 +88,10 @@ class DiagnoseConfig:
     reward: one-step samples per pair."""
     repeats: int = 4
     """reward: black-box runs of each sampled match set (RANSAC's seeds)."""
+    against: str | None = None
+    """reward: another setting's reward.json on the same pairs (the same --split,
+    --pairs and data; with the same sampling and train.seed, the same draws):
+    each component's ratio to it, paired by pair."""
     groups: tuple[str, ...] = ()
     """snr, transfer: modules or parameters below a group, by dotted path
     (``heatmap_head.2.weight``), reported as groups of their own as well."""
@@ -262,7 +266,13 @@ def main(cfg: DiagnoseConfig) -> Path:
     if cfg.what == "reward":
         meta = {"preset": cfg.config, "overrides": list(cfg.overrides)}
         return reward_noise.run(
-            config, {cfg.split: pairs}, cfg.estimates, cfg.repeats, out, meta
+            config,
+            {cfg.split: pairs},
+            cfg.estimates,
+            cfg.repeats,
+            out,
+            meta,
+            cfg.against,
         )
     if cfg.what == "credit":
         return credit.run(config, pairs, cfg.estimates, out, " ".join(cfg.overrides))

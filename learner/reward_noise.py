@@ -169,6 +169,40 @@ def scene_rows(comp: dict[str, np.ndarray], scenes: list[str], M: int) -> dict:
     return out
 
 
+def same_pairs(rows: list[dict], names: list[str], source: str) -> None:
+    """Raise unless the ``per_pair`` ``rows`` read from ``source`` are of the
+    pairs ``names``, in order."""
+    theirs = [r["pair"] for r in rows]
+    if theirs != names:
+        differ = [x for x, y in zip(theirs, names, strict=False) if x != y]
+        raise ValueError(
+            f"{source}: per_pair: not this run's pairs ({len(theirs)} against "
+            f"{len(names)}; the first that differs: {(differ or ['-'])[0]}); "
+            "measure both with the same --split, --pairs and data"
+        )
+
+
+def paired_ratios(
+    rows_a: list[dict], rows_b: list[dict], source: str = "", resamples: int = 2000
+) -> dict:
+    """Per component (and ``kpt_mean``), the ratio ``mean_b / mean_a`` over the
+    same pairs: ``per_pair`` rows of another setting ``a`` (read from ``source``)
+    and of this one ``b``. Percentile bootstrap over pairs (95 %), a pair's two
+    rows resampled together."""
+    same_pairs(rows_a, [r["pair"] for r in rows_b], source)
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, len(rows_a), size=(resamples, len(rows_a)))
+    out = {}
+    for k in (*COMPONENTS, "kpt_mean"):
+        a = np.array([r[k] for r in rows_a])
+        b = np.array([r[k] for r in rows_b])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            boot = b[idx].mean(1) / a[idx].mean(1)
+        low, high = percentile_interval(boot)
+        out[k] = {"value": float(b.mean() / a.mean()), "low": low, "high": high}
+    return out
+
+
 def _fmt(v: dict, digits: str = ".3g") -> str:
     return f"{v['value']:{digits}} [{v['low']:{digits}}, {v['high']:{digits}}]"
 
@@ -194,6 +228,19 @@ def reward_table(result: dict) -> str:
             cells += [_fmt(r[f"share_{k}"], ".2f") for k in COMPONENTS]
             cells.append(_fmt(r["ransac_in_kpt_mean"], ".2f"))
             lines.append(f"| {name} | {n} | " + " | ".join(cells) + " |")
+    for split, res in result["splits"].items():
+        if "against" in res:
+            r = res["against"]
+            lines += [
+                "",
+                f"{split}: ratio to {r['path']} (the same pairs)",
+                "",
+                "| key-point draw | match draw | RANSAC | key-point term |",
+                "|---|---|---|---|",
+                "| "
+                + " | ".join(_fmt(r[k], ".2f") for k in (*COMPONENTS, "kpt_mean"))
+                + " |",
+            ]
     return "\n".join(lines)
 
 
@@ -204,9 +251,24 @@ def run(
     repeats: int,
     out: Path,
     meta: dict,
+    against: str | None = None,
 ) -> Path:
     """``rfp diagnose --what reward`` on each split's pairs: writes ``reward.json``
-    (with each pair's components) and ``reward.md``; returns the JSON path."""
+    (with each pair's components) and ``reward.md``; returns the JSON path.
+    ``against``: another setting's ``reward.json`` of the same pairs, each
+    component's ratio to it (:func:`paired_ratios`)."""
+    reference = json.loads(Path(against).read_text()) if against else None
+    # Checked before anything is measured, not after an hour of it.
+    for split, pairs in splits.items():
+        if reference is None:
+            break
+        if split not in reference["splits"]:
+            raise ValueError(
+                f"{against}: splits: no {split!r} split "
+                f"(it has {', '.join(reference['splits'])})"
+            )
+        names = [f"{p.scene}/{p.name}" for p in pairs]
+        same_pairs(reference["splits"][split]["per_pair"], names, str(against))
     M = config.sampling.match_samples
     result: dict = {
         "config": meta,
@@ -241,6 +303,11 @@ def run(
                 for i, p in enumerate(pairs)
             ],
         }
+        if reference is not None:
+            rows = reference["splits"][split]["per_pair"]
+            here = result["splits"][split]
+            ratios = paired_ratios(rows, here["per_pair"], str(against))
+            here["against"] = {"path": str(against), **ratios}
     (out / "reward.json").write_text(json.dumps(result, indent=1))
     table = reward_table(result)
     (out / "reward.md").write_text(table + "\n")

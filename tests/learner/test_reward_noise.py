@@ -16,7 +16,13 @@ from common.data import build_dataset
 from common.models.registry import build_backbone
 from learner.diagnose import DiagnoseConfig, main, spread_pairs
 from learner.learner import Learner
-from learner.reward_noise import measure, pooled, repeat_seed, variance_components
+from learner.reward_noise import (
+    measure,
+    paired_ratios,
+    pooled,
+    repeat_seed,
+    variance_components,
+)
 from rollout.pool import make_pool
 from tests.helpers.configs import FAST
 
@@ -68,6 +74,60 @@ def test_pooled_shares_and_ransacs_part_of_the_key_point_term():
     assert r["ransac_in_kpt_mean"]["value"] == pytest.approx(3.0 / 5.0)
     for v in r.values():
         assert v["low"] <= v["value"] <= v["high"]
+
+
+def _rows(names, **cols):
+    return [
+        {"pair": n, **{k: float(v[i]) for k, v in cols.items()}}
+        for i, n in enumerate(names)
+    ]
+
+
+def test_paired_ratios_resample_a_pairs_two_rows_together():
+    names = ["s/0-1", "s/1-2", "t/0-1"]
+    a = _rows(
+        names,
+        keypoints=[1, 2, 3],
+        matches=[1, 1, 1],
+        ransac=[1, 3, 8],
+        kpt_mean=[2, 2, 2],
+    )
+    b = _rows(
+        names,
+        keypoints=[2, 4, 6],
+        matches=[3, 0, 0],
+        ransac=[1, 3, 8],
+        kpt_mean=[1, 1, 1],
+    )
+    r = paired_ratios(a, b, resamples=300)
+    # b = 2a pair by pair: every resample gives 2 exactly.
+    assert (r["keypoints"]["value"], r["keypoints"]["low"], r["keypoints"]["high"]) == (
+        2.0,
+        2.0,
+        2.0,
+    )
+    assert r["ransac"]["value"] == 1.0 and r["kpt_mean"]["value"] == 0.5
+    assert r["matches"]["value"] == pytest.approx(1.0)
+    assert r["matches"]["low"] < 1.0 < r["matches"]["high"]
+
+
+def test_paired_ratios_refuse_other_pairs_and_name_the_file():
+    a = _rows(
+        ["s/0-1", "s/1-2"],
+        keypoints=[1, 1],
+        matches=[1, 1],
+        ransac=[1, 1],
+        kpt_mean=[1, 1],
+    )
+    b = _rows(
+        ["s/0-1", "s/2-3"],
+        keypoints=[1, 1],
+        matches=[1, 1],
+        ransac=[1, 1],
+        kpt_mean=[1, 1],
+    )
+    with pytest.raises(ValueError, match=r"ref/reward.json: per_pair: .*s/1-2"):
+        paired_ratios(a, b, "ref/reward.json")
 
 
 def test_repeat_zero_keeps_trainings_seed_and_the_others_differ():
@@ -124,3 +184,33 @@ def test_diagnose_reward_writes_the_table(tmp_path):
     table = (out / "reward.md").read_text()
     assert "| train | 3 |" in table and "| train, translation error | 3 |" in table
     assert set(split["errors"]) == {"rotation", "translation"}
+    # The same setting again, against the first: the same draws and seeds, so
+    # every pair's components are equal and the ratios 1.
+    again = main(
+        DiagnoseConfig(
+            what="reward",
+            overrides=(*FAST, "sampling.keypoint_samples=2"),
+            pairs=3,
+            estimates=1,
+            repeats=2,
+            against=str(path),
+            output=str(tmp_path / "again"),
+        )
+    )
+    ratio = json.loads(again.read_text())["splits"]["train"]["against"]
+    assert ratio["kpt_mean"]["value"] == pytest.approx(1.0)
+    assert ratio["path"] == str(path)
+    assert "train: ratio to" in (tmp_path / "again" / "reward.md").read_text()
+    with pytest.raises(ValueError, match="splits: no 'val' split"):
+        main(
+            DiagnoseConfig(
+                what="reward",
+                overrides=(*FAST, "sampling.keypoint_samples=2"),
+                split="val",
+                pairs=2,
+                estimates=1,
+                repeats=2,
+                against=str(path),
+                output=str(tmp_path / "val"),
+            )
+        )
