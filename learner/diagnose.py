@@ -19,7 +19,8 @@ Writes ``snr.json``, ``snr.md`` and ``snr.png`` into ``--output``.
 and validation: does the training pairs' mean gradient point where the held-out
 pairs' does (:mod:`learner.transfer`; the transfer ratio, per group and per
 scene of either split)? Writes ``transfer.json``, ``transfer.md`` and the pairs'
-mean gradients, ``transfer_means.npz``.
+mean gradients, ``transfer_means.npz``. ``--pool DIR ...`` pools replicates of
+the same pairs (each its own ``train.seed``) from their folders instead.
 
 ``reward``: where the noise of the reward itself comes from: on ``--pairs``
 pairs, ``--estimates`` one-step samples each, every black-box task run
@@ -88,6 +89,10 @@ class DiagnoseConfig:
     reward: one-step samples per pair."""
     repeats: int = 4
     """reward: black-box runs of each sampled match set (RANSAC's seeds)."""
+    pool: tuple[str, ...] = ()
+    """transfer: output folders of earlier measurements of the same pairs, each
+    with its own train.seed, pooled instead of measuring (pair means weighted by
+    their estimates)."""
     against: str | None = None
     """reward: another setting's reward.json on the same pairs (the same --split,
     --pairs and data; with the same sampling and train.seed, the same draws):
@@ -243,6 +248,10 @@ def main(cfg: DiagnoseConfig) -> Path:
     out = Path(cfg.output)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.train.seed)
+    if cfg.pool and cfg.what != "transfer":
+        raise ValueError("--pool: only with --what transfer")
+    if cfg.what == "transfer" and cfg.pool:
+        return transfer.pool(cfg.pool, out)
     if cfg.what == "transfer":
         pairs_a = spread_pairs(build_dataset(config.data, "train"), cfg.pairs)
         pairs_b = spread_pairs(build_dataset(config.data, "val"), cfg.pairs)
@@ -317,13 +326,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     flags.add_arguments(
         parser,
         DiagnoseConfig,
-        repeat=("overrides", "weights", "groups"),
+        repeat=("overrides", "weights", "groups", "pool"),
         custom={
             "what": {"choices": WHATS, "required": True},
             "overrides": {"names": ["--set"], "metavar": "KEY=VALUE"},
             "split": {"choices": ("train", "val")},
             "weights": {"metavar": "[NAME=]PATH"},
             "groups": {"names": ["--group"], "metavar": "DOTTED.PATH"},
+            "pool": {"metavar": "DIR"},
         },
     )
 

@@ -251,19 +251,83 @@ def run(
     """``rfp diagnose --what transfer``: writes ``transfer.json``,
     ``transfer.md`` and the pair means (``transfer_means.npz``: ``GROUP/train``,
     ``GROUP/held_out``, rows in the order of the JSON's pairs, for other splits of
-    the pairs afterwards) into ``out``; returns the JSON path."""
+    the pairs and :func:`pool` afterwards) into ``out``; returns the JSON path."""
     result, means = measure(config, pairs_a, pairs_b, estimates, extra)
+    result["config"] = meta
+    result["estimates"] = estimates
+    result["pairs"] = {
+        "train": [f"{p.scene}/{p.name}" for p in pairs_a],
+        "held_out": [f"{p.scene}/{p.name}" for p in pairs_b],
+    }
+    return _write(result, means, out)
+
+
+def pool(folders: Sequence[str], out: Path) -> Path:
+    """``rfp diagnose --what transfer --pool DIR ...``: replicates of the same
+    pairs (each its own ``train.seed``, so its own draws), their pair means
+    averaged pair by pair, weighted by each one's estimates per pair, then
+    :func:`transfer` on them as if one run had taken all the estimates. Writes
+    what :func:`run` writes; returns the JSON path."""
+    runs = []
+    for folder in folders:
+        path = Path(folder) / "transfer.json"
+        result = json.loads(path.read_text())
+        if "estimates" not in result:
+            raise ValueError(
+                f"{path}: estimates: missing (a measurement written "
+                "before pooling existed); measure it again"
+            )
+        runs.append((path, result, dict(np.load(Path(folder) / "transfer_means.npz"))))
+    first_path, first, first_means = runs[0]
+    for i, (path, result, means) in enumerate(runs):
+        if result["pairs"] != first["pairs"]:
+            raise ValueError(f"{path}: pairs: not those of {first_path}")
+        if set(means) != set(first_means):
+            raise ValueError(
+                f"{path}: groups: {sorted(means)} against "
+                f"{first_path}'s {sorted(first_means)}"
+            )
+        for other_path, _, other in runs[:i]:
+            if np.array_equal(means["all/train"], other["all/train"]):
+                # The same seed draws the same samples: pooled, they would count
+                # as independent estimates and shrink the intervals falsely.
+                raise ValueError(
+                    f"{path}: the same draws as {other_path} (the same "
+                    "train.seed?); each replicate needs its own"
+                )
+    total = sum(r["estimates"] for _, r, _ in runs)
+    names = dict.fromkeys(key.rsplit("/", 1)[0] for key in first_means)
+    means = {
+        n: tuple(
+            sum(r["estimates"] * m[f"{n}/{side}"] for _, r, m in runs) / total
+            for side in ("train", "held_out")
+        )
+        for n in names
+    }
+    groups = {n: transfer(a, b) for n, (a, b) in means.items()}
+    for n in groups:
+        groups[n]["parameters"] = int(means[n][0].shape[1])
+    scenes = {k: [p.rsplit("/", 1)[0] for p in v] for k, v in first["pairs"].items()}
+    a, b = means["all"]
+    result = {
+        "groups": groups,
+        "scene_group": "all",
+        "scenes": by_scene(a, scenes["train"], b, scenes["held_out"]),
+        "config": first["config"],
+        "estimates": total,
+        "pooled_from": [str(f) for f in folders],
+        "pairs": first["pairs"],
+    }
+    return _write(result, means, out)
+
+
+def _write(result: dict, means: dict, out: Path) -> Path:
     arrays = {
         f"{n}/{side}": m
         for n, ab in means.items()
         for side, m in zip(("train", "held_out"), ab, strict=True)
     }
     np.savez_compressed(out / "transfer_means.npz", **arrays)
-    result["config"] = meta
-    result["pairs"] = {
-        "train": [f"{p.scene}/{p.name}" for p in pairs_a],
-        "held_out": [f"{p.scene}/{p.name}" for p in pairs_b],
-    }
     (out / "transfer.json").write_text(json.dumps(result, indent=1))
     table = transfer_table(result)
     (out / "transfer.md").write_text(table + "\n")

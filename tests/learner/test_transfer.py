@@ -5,6 +5,7 @@ measurement end to end on real pairs."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -186,3 +187,40 @@ def test_means_only_keeps_the_mean_of_the_same_estimates():
         expect = pair_means(full[group])
         assert np.abs(expect).max() > 0
         assert pair_means(means[group]) == pytest.approx(expect, rel=1e-5, abs=1e-9)
+
+
+def test_pool_weights_replicates_by_their_estimates(tmp_path):
+    overrides = (*FAST, "sampling.keypoint_samples=2", "data.synthetic_val_pairs=3")
+    folders = []
+    for seed, estimates in ((0, 2), (1, 1)):
+        folders.append(str(tmp_path / f"seed{seed}"))
+        main(
+            DiagnoseConfig(
+                what="transfer",
+                overrides=(*overrides, f"train.seed={seed}"),
+                pairs=3,
+                estimates=estimates,
+                output=folders[-1],
+            )
+        )
+    out = tmp_path / "pooled"
+    path = main(DiagnoseConfig(what="transfer", pool=tuple(folders), output=str(out)))
+    result = json.loads(path.read_text())
+    assert result["estimates"] == 3 and result["pooled_from"] == folders
+    m0, m1 = (np.load(f"{f}/transfer_means.npz") for f in folders)
+    pooled = np.load(out / "transfer_means.npz")
+    for key in ("all/train", "all/held_out"):
+        np.testing.assert_allclose(pooled[key], (2 * m0[key] + m1[key]) / 3)
+    again = transfer(pooled["all/train"], pooled["all/held_out"], resamples=10)
+    assert result["groups"]["all"]["cross"]["value"] == pytest.approx(
+        again["cross"]["value"]
+    )
+    with pytest.raises(ValueError, match="the same draws as"):
+        main(DiagnoseConfig(what="transfer", pool=(folders[0],) * 2, output=str(out)))
+    old = json.loads(Path(folders[1], "transfer.json").read_text())
+    del old["estimates"]
+    Path(folders[1], "transfer.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match=r"seed1/transfer.json: estimates: missing"):
+        main(DiagnoseConfig(what="transfer", pool=tuple(folders), output=str(out)))
+    with pytest.raises(ValueError, match="--pool: only with --what transfer"):
+        main(DiagnoseConfig(what="snr", pool=tuple(folders), output=str(out)))
