@@ -164,18 +164,25 @@ def test_repeat_zero_is_trainings_run_and_the_cap_holds(tmp_path):
     box.close()
 
 
-def test_diagnose_reward_writes_the_table(tmp_path):
-    out = tmp_path / "reward"
-    path = main(
+def _reward(out, **kw):
+    """``rfp diagnose --what reward`` on 3 synthetic pairs (2 of a split's
+    key-point samples, 2 repeats), into ``out``."""
+    kw = {"pairs": 3, **kw}
+    return main(
         DiagnoseConfig(
             what="reward",
             overrides=(*FAST, "sampling.keypoint_samples=2"),
-            pairs=3,
             estimates=1,
             repeats=2,
             output=str(out),
+            **kw,
         )
     )
+
+
+def test_diagnose_reward_writes_the_table(tmp_path):
+    out = tmp_path / "reward"
+    path = _reward(out)
     result = json.loads(path.read_text())
     split = result["splits"]["train"]
     assert split["pairs"] == 3 and len(split["per_pair"]) == 3
@@ -186,31 +193,10 @@ def test_diagnose_reward_writes_the_table(tmp_path):
     assert set(split["errors"]) == {"rotation", "translation"}
     # The same setting again, against the first: the same draws and seeds, so
     # every pair's components are equal and the ratios 1.
-    again = main(
-        DiagnoseConfig(
-            what="reward",
-            overrides=(*FAST, "sampling.keypoint_samples=2"),
-            pairs=3,
-            estimates=1,
-            repeats=2,
-            against=str(path),
-            output=str(tmp_path / "again"),
-        )
-    )
+    again = _reward(tmp_path / "again", against=str(path))
     ratio = json.loads(again.read_text())["splits"]["train"]["against"]
     assert ratio["kpt_mean"]["value"] == pytest.approx(1.0)
     assert ratio["path"] == str(path)
     assert "train: ratio to" in (tmp_path / "again" / "reward.md").read_text()
     with pytest.raises(ValueError, match="splits: no 'val' split"):
-        main(
-            DiagnoseConfig(
-                what="reward",
-                overrides=(*FAST, "sampling.keypoint_samples=2"),
-                split="val",
-                pairs=2,
-                estimates=1,
-                repeats=2,
-                against=str(path),
-                output=str(tmp_path / "val"),
-            )
-        )
+        _reward(tmp_path / "val", split="val", pairs=2, against=str(path))
