@@ -187,6 +187,25 @@ def transfer_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def summarise(
+    means: dict[str, tuple[np.ndarray, np.ndarray]],
+    scenes_a: list[str],
+    scenes_b: list[str],
+) -> dict:
+    """From each group's pair means ``(P, D)`` and ``(Q, D)``: :func:`transfer`
+    per group (with its parameter count) and, for ``all``, per scene of either
+    split (:func:`by_scene`)."""
+    groups = {n: transfer(a, b) for n, (a, b) in means.items()}
+    for n in groups:
+        groups[n]["parameters"] = int(means[n][0].shape[1])
+    a, b = means["all"]
+    return {
+        "groups": groups,
+        "scene_group": "all",
+        "scenes": by_scene(a, scenes_a, b, scenes_b),
+    }
+
+
 def measure(
     config: Config,
     pairs_a: list,
@@ -223,14 +242,9 @@ def measure(
         1, (len(pairs_a) + len(pairs_b)) * estimates
     )
     means = {n: (pair_means(ga[n]), pair_means(gb[n])) for n in ga}
-    groups = {n: transfer(a, b) for n, (a, b) in means.items()}
-    for n in groups:
-        groups[n]["parameters"] = int(means[n][0].shape[1])
     scenes_a, scenes_b = [p.scene for p in pairs_a], [p.scene for p in pairs_b]
     return {
-        "groups": groups,
-        "scene_group": "all",
-        "scenes": by_scene(means["all"][0], scenes_a, means["all"][1], scenes_b),
+        **summarise(means, scenes_a, scenes_b),
         "loss_mean": {
             "train": float(np.mean(sum(la, []))),
             "held_out": float(np.mean(sum(lb, []))),
@@ -304,15 +318,9 @@ def pool(folders: Sequence[str], out: Path) -> Path:
         )
         for n in names
     }
-    groups = {n: transfer(a, b) for n, (a, b) in means.items()}
-    for n in groups:
-        groups[n]["parameters"] = int(means[n][0].shape[1])
     scenes = {k: [p.rsplit("/", 1)[0] for p in v] for k, v in first["pairs"].items()}
-    a, b = means["all"]
     result = {
-        "groups": groups,
-        "scene_group": "all",
-        "scenes": by_scene(a, scenes["train"], b, scenes["held_out"]),
+        **summarise(means, scenes["train"], scenes["held_out"]),
         "config": first["config"],
         "estimates": total,
         "pooled_from": [str(f) for f in folders],
