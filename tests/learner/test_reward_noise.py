@@ -13,9 +13,8 @@ import torch
 
 from common.config import load_config
 from common.data import build_dataset
-from common.models.registry import build_backbone
 from learner.diagnose import DiagnoseConfig, main, spread_pairs
-from learner.learner import Learner
+from learner.measuring import measuring
 from learner.reward_noise import (
     measure,
     paired_ratios,
@@ -23,7 +22,6 @@ from learner.reward_noise import (
     repeat_seed,
     variance_components,
 )
-from rollout.pool import make_pool
 from tests.helpers.configs import FAST
 
 
@@ -151,17 +149,20 @@ def test_repeat_zero_is_trainings_run_and_the_cap_holds(tmp_path):
     assert got.max() <= 30.0 and max(m["err_R"].max(), m["err_t"].max()) <= 30.0
     # Training's own runs of the same steps (their order and draws; these easy
     # pairs give every RANSAC seed one loss, so the seed is repeat_seed's test).
-    # A learner and black box of their own.
+    # A learner and black box of their own (the measurement's set-up; the
+    # drawing, ordering and capping below are this test's).
     torch.manual_seed(0)
-    model, _ = build_backbone(config.model)
-    learner, box = Learner(config, model, "cpu"), make_pool(config)
-    for p, pair in enumerate(pairs):
-        _, tasks = learner.sample([pair], [0], graph=False, step=5 + p)
-        results = sorted(box.run(tasks), key=lambda r: r.run_id)
-        for key, name in (("losses", "loss"), ("err_R", "err_R"), ("err_t", "err_t")):
-            want = np.minimum([getattr(r, name) for r in results], 30.0)
-            np.testing.assert_allclose(m[key][p, :, :, 0].reshape(-1), want)
-    box.close()
+    with measuring(config) as (learner, box):
+        for p, pair in enumerate(pairs):
+            _, tasks = learner.sample([pair], [0], graph=False, step=5 + p)
+            results = sorted(box.run(tasks), key=lambda r: r.run_id)
+            for key, name in (
+                ("losses", "loss"),
+                ("err_R", "err_R"),
+                ("err_t", "err_t"),
+            ):
+                want = np.minimum([getattr(r, name) for r in results], 30.0)
+                np.testing.assert_allclose(m[key][p, :, :, 0].reshape(-1), want)
 
 
 def _reward(out, **kw):

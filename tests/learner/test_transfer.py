@@ -13,12 +13,10 @@ import torch
 
 from common.config import load_config
 from common.data import build_dataset
-from common.models.registry import build_backbone
 from learner.diagnose import DiagnoseConfig, main
-from learner.learner import Learner
+from learner.measuring import measuring
 from learner.snr import collect_grads
 from learner.transfer import by_scene, pair_means, transfer, transfer_table
-from rollout.pool import make_pool
 from tests.helpers.configs import FAST
 
 
@@ -167,17 +165,12 @@ def test_means_only_keeps_the_mean_of_the_same_estimates():
     out = []
     for means_only in (False, True):
         torch.manual_seed(0)
-        model, _ = build_backbone(config.model)
-        learner = Learner(config, model, "cpu")
-        blackbox = make_pool(config)
-        try:
+        with measuring(config) as (learner, blackbox):
             # convPb named again as an extra: "all" must still hold it once.
             extra = ("convPb.bias", "convPb")
             grads, _ = collect_grads(
                 learner, blackbox, pairs, 2, extra, means_only=means_only
             )
-        finally:
-            blackbox.close()
         out.append(grads)
     full, means = out
     assert all(len(row) == 1 for row in means["all"])
