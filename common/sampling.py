@@ -92,7 +92,10 @@ def _standardised(flat: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor
 
 
 def keypoint_log_prob(
-    log_density: torch.Tensor, idx: torch.Tensor, replacement: bool = True
+    log_density: torch.Tensor,
+    idx: torch.Tensor,
+    replacement: bool = True,
+    per_point: bool = False,
 ) -> torch.Tensor:
     """Log-probability of key-point sets drawn from the density.
 
@@ -109,14 +112,17 @@ def keypoint_log_prob(
         log_density: ``(..., P)`` from :func:`keypoint_log_density`.
         idx: ``(..., S, N)`` flat pixel indices of S samples of N draws each, in
             draw order; ``...`` matches ``log_density``'s batch dimensions.
+        per_point: return each draw's term ``(..., S, N)`` (``log P(x_j)``, or
+            its Plackett-Luce conditional), whose sum is ``log P(X)``: what a
+            per-key-point reward weights (``learner/match_reward.py``).
 
     Returns:
-        ``(..., S)``.
+        ``(..., S)``, or ``(..., S, N)`` with ``per_point``.
     """
     expanded = log_density.unsqueeze(-2).expand(*idx.shape[:-1], log_density.shape[-1])
     drawn = expanded.gather(-1, idx)  # (..., S, N)
     if replacement:
-        return drawn.sum(-1)
+        return drawn if per_point else drawn.sum(-1)
     left_out = expanded.scatter(-1, idx, float("-inf"))  # (..., S, P)
     has_left = torch.isfinite(left_out).any(-1)  # (..., S)
     # logsumexp over nothing but -inf has a NaN gradient: zeros stand in where the
@@ -129,7 +135,8 @@ def keypoint_log_prob(
     )
     suffix = torch.logcumsumexp(drawn.flip(-1), -1).flip(-1)  # (..., S, N)
     remaining = torch.logaddexp(suffix, log_left.unsqueeze(-1))
-    return (drawn - remaining).sum(-1)
+    terms = drawn - remaining  # (..., S, N)
+    return terms if per_point else terms.sum(-1)
 
 
 def sample_keypoints(
@@ -301,7 +308,9 @@ def match_log_density(dist: torch.Tensor) -> torch.Tensor:
     return torch.log_softmax(-dist, dim=-1)
 
 
-def match_log_prob(dist: torch.Tensor, draws: torch.Tensor) -> torch.Tensor:
+def match_log_prob(
+    dist: torch.Tensor, draws: torch.Tensor, per_draw: bool = False
+) -> torch.Tensor:
     """Log-probability of match sets drawn i.i.d. with replacement from the MNN list.
 
     ``log P(M | X) = sum_m counts_m * log P(m)``, written as a sum over draws.
@@ -309,13 +318,15 @@ def match_log_prob(dist: torch.Tensor, draws: torch.Tensor) -> torch.Tensor:
     Args:
         dist: ``(..., K)`` MNN descriptor distances.
         draws: ``(..., S, k)`` indices into the MNN list.
+        per_draw: return each draw's term ``(..., S, k)`` instead of their sum.
 
     Returns:
-        ``(..., S)``.
+        ``(..., S)``, or ``(..., S, k)`` with ``per_draw``.
     """
     log_density = match_log_density(dist)
     expanded = log_density.unsqueeze(-2).expand(*draws.shape[:-1], dist.shape[-1])
-    return expanded.gather(-1, draws).sum(-1)
+    terms = expanded.gather(-1, draws)  # (..., S, k)
+    return terms if per_draw else terms.sum(-1)
 
 
 def num_match_draws(num_mnn: int, fraction: float) -> int:

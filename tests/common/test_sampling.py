@@ -378,3 +378,13 @@ def test_ratio_second_neighbour_is_a_distinct_keypoint_by_hand():
     # Nothing outside the window: no second neighbour, ratio 1 (as for M = 1).
     alone = sampling.mutual_nearest_neighbours(desc0, desc1[:3], kpts1[:3])
     assert alone.ratio.tolist() == [1.0]
+
+
+def test_per_point_terms_sum_to_the_log_probability():
+    log_density = torch.log_softmax(torch.randn(2, 50), -1)
+    idx = torch.stack([torch.randperm(50)[:20] for _ in range(6)]).view(2, 3, 20)
+    for replacement in (True, False):
+        terms = sampling.keypoint_log_prob(log_density, idx, replacement, True)
+        total = sampling.keypoint_log_prob(log_density, idx, replacement)
+        assert terms.shape == (2, 3, 20)
+        assert torch.allclose(terms.sum(-1), total, atol=1e-5)
