@@ -25,6 +25,9 @@ class ConfigError(ValueError):
 BASELINES = ("mean", "loo")
 #: ``sampling.candidates``: where key points are drawn (learner.Learner._forward).
 CANDIDATES = ("image", "test", "rank")
+#: ``sampling.reward``: what the key-point and match terms are weighted by
+#: (learner.match_reward).
+REWARDS = ("pose", "matches")
 #: ``wandb.mode``.
 WANDB_MODES = ("online", "offline", "disabled", "auto")
 
@@ -166,6 +169,27 @@ class SamplingConfig:
     the objective holds, cannot grow the support under the draws (run M: +20 %
     candidates on the held-out images within 90 steps, the draws' share in the
     top 2000 down 3 points against the control)."""
+    reward: str = "pose"
+    """What the key-point and match terms are weighted by. ``pose``: each run's
+    black-box pose loss (the paper's). ``matches``: DISK's reward from the ground
+    truth, with no RANSAC in it: a mutual-nearest-neighbour match that is a
+    ground-truth inlier (``match_threshold``) has loss -1, any other
+    ``false_match_penalty``; each drawn
+    match weights its own log-probability by its loss, each key point its own
+    term by its match's loss (0 unmatched), leave-one-out baselines
+    (``learner/match_reward.py``). The black box still runs every sample (the
+    metrics, NG-RANSAC's term). Why: ``rfp diagnose --what reward`` found one
+    pose-loss run's variance 86 % RANSAC's luck on matches already drawn and 2 %
+    the key-point draw, the only part that can train the heat map."""
+    false_match_penalty: float = 0.25
+    """``reward=matches``: the loss of a match that is not a ground-truth inlier
+    (a true one's is -1; DISK's lambda_fp)."""
+    match_threshold: float = 0.001
+    """``reward=matches``: the Sampson distance to the ground-truth epipolar
+    geometry (normalised coordinates) below which a match is a ground-truth
+    inlier. The default is the paper's Table 1 statistic, about 0.5 px at 640 px
+    and a focal length near 500; loose ground truth or small images need more
+    (DISK counts 2 px)."""
 
 
 @dataclass(frozen=True)
@@ -429,6 +453,7 @@ def help_text() -> str:
 __all__ = [
     "BASELINES",
     "CANDIDATES",
+    "REWARDS",
     "WANDB_MODES",
     "Config",
     "ConfigError",

@@ -8,7 +8,14 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from common.config import BASELINES, CANDIDATES, WANDB_MODES, Config, ConfigError
+from common.config import (
+    BASELINES,
+    CANDIDATES,
+    REWARDS,
+    WANDB_MODES,
+    Config,
+    ConfigError,
+)
 from common.data import SOURCES
 from common.data.multi import split_entries
 from common.estimators import estimator_names
@@ -39,6 +46,7 @@ def config_problems(config: Config) -> list[str]:
         _choice("model.backbone", m.backbone, BACKBONES),
         _choice("sampling.baseline", s.baseline, BASELINES),
         _choice("sampling.candidates", s.candidates, CANDIDATES),
+        _choice("sampling.reward", s.reward, REWARDS),
         _choice("estimator.name", e.name, estimator_names()),
         _choice("wandb.mode", w.mode, WANDB_MODES),
     ]
@@ -82,9 +90,14 @@ def config_problems(config: Config) -> list[str]:
         ("sampling.advantage_std_floor", s.advantage_std_floor),
         ("sampling.spread", s.spread),
         ("sampling.loss_cap", s.loss_cap),
+        ("sampling.match_threshold", s.match_threshold),
     ):
         if value is not None and not value > 0:
             out.append(f"{key}: above 0 or null, got {value}")
+    if s.false_match_penalty < 0:
+        out.append(
+            f"sampling.false_match_penalty: at least 0, got {s.false_match_penalty}"
+        )
     if not 0 < s.match_fraction <= 1:
         out.append(f"sampling.match_fraction: in (0, 1], got {s.match_fraction}")
     if d.source != "synthetic" and d.path is None:

@@ -22,6 +22,7 @@ from common.guided_ransac import hypothesis_pool_log_prob
 from common.models.base import FeatureNet
 from common.models.ngransac import ngransac_inputs
 from common.types import Pair, RolloutResult, RolloutTask
+from learner import match_reward
 from learner.optim import grad_norm, make_optimizer, trainable_parameters
 from learner.reinforce import reinforce_surrogate
 from learner.samples import PairSample, Replay, make_task, sample_metrics
@@ -129,35 +130,45 @@ class Learner:
         if r is None:
             return sample
         nM = self.config.sampling.match_samples
-        logps, descs = [], []
+        terms, descs = [], []
         images = (r.pair.image0, r.pair.image1)
         replacement = self.config.sampling.replacement
         for image, idx, support in zip(images, r.kpt_idx, r.support, strict=True):
             # The support the draws came from, not today's: the draws' probability
             # is conditional on it, and a drawn pixel may have left today's.
             log_density, desc_map, _ = self._forward(image, support)
-            logps.append(
-                sampling.keypoint_log_prob(log_density, idx[None], replacement)[0]
-            )
+            terms.append(
+                sampling.keypoint_log_prob(
+                    log_density, idx[None], replacement, per_point=True
+                )[0]
+            )  # (S, N)
             descs.append(self._describe(desc_map, idx, image.shape[1]))
-        logp_matches = []
+        logp_matches, match_terms = [], []
         for x, ((i0, i1), draws) in enumerate(zip(r.mnn, r.draws, strict=True)):
             # The MNN list as drawn, with today's distances: the same formula as
             # mutual_nearest_neighbours, so unchanged weights give the same values.
             dist = sampling.match_distances(descs[0][x][i0], descs[1][x][i1])
-            logp_matches.append(sampling.match_log_prob(dist, draws))
+            match_terms.append(sampling.match_log_prob(dist, draws, per_draw=True))
+            logp_matches.append(match_terms[-1].sum(-1))
         log_weights: list[torch.Tensor | None] = []
         for (m0, m1, ratio), draws in zip(r.ngransac_inputs, r.draws, strict=True):
             weights = self._ngransac_log_weights(
                 r.pair, m0, m1, ratio, draws.cpu().numpy()
             )
             log_weights += [None] * nM if weights is None else list(weights)
+        surrogate = None
+        if r.advantages is not None:
+            kpt_adv, match_adv = r.advantages
+            surrogate = match_reward.reward_surrogate(
+                terms, kpt_adv, match_terms, match_adv
+            )
         return dataclasses.replace(
             sample,
-            logp_kpts=logps[0] + logps[1],
+            logp_kpts=terms[0].sum(-1) + terms[1].sum(-1),
             logp_matches=torch.stack(logp_matches),  # (nX, nM)
             log_weights=log_weights,
             replay=None,
+            reward_surrogate=surrogate,
         )
 
     def _forward(
@@ -209,17 +220,19 @@ class Learner:
         torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None
     ]:
         """Draw key points of one image: flat indices ``(S, N)``, ``kpts (S, N, 2)``,
-        ``desc (S, N, D)``, ``log P(X)`` ``(S,)`` and the support drawn from
-        (None: the whole image)."""
+        ``desc (S, N, D)``, each draw's log-probability term ``(S, N)`` (their sum
+        is ``log P(X)``) and the support drawn from (None: the whole image)."""
         log_density, desc_map, support = self._forward(image)
         sc = self.config.sampling
         idx = sampling.sample_keypoints(
             log_density, num_samples, sc.num_keypoints, self.generator, sc.replacement
         )  # (1, S, N)
-        logp = sampling.keypoint_log_prob(log_density, idx, sc.replacement)[0]  # (S,)
+        terms = sampling.keypoint_log_prob(
+            log_density, idx, sc.replacement, per_point=True
+        )[0]  # (S, N)
         kpts = sampling.index_to_pixel(idx[0], image.shape[1])  # (S, N, 2)
         desc = self._describe(desc_map, idx[0], image.shape[1])
-        return idx[0], kpts, desc, logp, support
+        return idx[0], kpts, desc, terms, support
 
     def _clock(self) -> float:
         # CUDA runs asynchronously: synchronise so forward time is not charged to
@@ -234,25 +247,31 @@ class Learner:
         sc = self.config.sampling
         nX, nM = sc.keypoint_samples, sc.match_samples
         version = self.policy_version
-        idx0, kpts0, desc0, logp0, sup0 = self._describe_samples(pair.image0, nX)
-        idx1, kpts1, desc1, logp1, sup1 = self._describe_samples(pair.image1, nX)
+        idx0, kpts0, desc0, terms0, sup0 = self._describe_samples(pair.image0, nX)
+        idx1, kpts1, desc1, terms1, sup1 = self._describe_samples(pair.image1, nX)
         replay = (
             Replay(pair, [idx0, idx1], [], [], [], [sup0, sup1])
             if keep_replay
             else None
         )
         logp_matches, num_mnn, num_drawn, log_weights, tasks = [], [], [], [], []
+        # reward=matches: per key-point sample, its MNN list and its draws' terms
+        gt_lists, match_terms = [], []
         for x in range(nX):
             mnn = sampling.mutual_nearest_neighbours(
                 desc0[x], desc1[x], kpts1[x], ratio=self.ngransac is not None
             )
             k = sampling.num_match_draws(len(mnn), sc.match_fraction)
             draws = sampling.sample_matches(mnn.dist, nM, k, self.generator)  # (nM, k)
-            logp_matches.append(sampling.match_log_prob(mnn.dist, draws))
+            draw_terms = sampling.match_log_prob(mnn.dist, draws, per_draw=True)
+            logp_matches.append(draw_terms.sum(-1))  # (nM,)
             num_mnn.append(len(mnn))
             num_drawn.append(k)
             m0 = kpts0[x][mnn.idx0].detach().cpu().numpy()  # (K, 2)
             m1 = kpts1[x][mnn.idx1].detach().cpu().numpy()
+            if sc.reward == "matches":
+                gt_lists.append((mnn, m0, m1, draws))
+                match_terms.append(draw_terms)
             ratio = None if mnn.ratio is None else mnn.ratio.cpu().numpy()
             draws_np = draws.cpu().numpy()
             weights = self._ngransac_log_weights(pair, m0, m1, ratio, draws_np)
@@ -267,9 +286,32 @@ class Learner:
                 seed = self._task_seed(seed_step, *key)
                 task = make_task(pair, key, m0[sel], m1[sel], lw, seed, version)
                 tasks.append(task)
+        advantages, surrogate = None, None
+        if sc.reward == "matches":
+            tc = self.config.train
+            control = (
+                np.random.default_rng([tc.seed, seed_step, pair_id, 0x5EED])
+                if tc.shuffle_losses
+                else None
+            )
+            sizes = (idx0.shape[1], idx1.shape[1])
+            advantages = match_reward.advantages(
+                pair,
+                gt_lists,
+                sizes,
+                sc.false_match_penalty,
+                sc.match_threshold,
+                control,
+            )
+            kpt_adv, match_adv = advantages
+            surrogate = match_reward.reward_surrogate(
+                [terms0, terms1], kpt_adv, match_terms, match_adv
+            )
+            if replay is not None:
+                replay.advantages = advantages
         sample = PairSample(
             pair_id=pair_id,
-            logp_kpts=logp0 + logp1,
+            logp_kpts=terms0.sum(-1) + terms1.sum(-1),
             logp_matches=torch.stack(logp_matches),  # (nX, nM)
             num_mnn=num_mnn,
             num_drawn=num_drawn,
@@ -278,6 +320,7 @@ class Learner:
             ).tolist(),
             log_weights=log_weights,
             replay=replay,
+            reward_surrogate=surrogate,
         )
         return sample, tasks
 
@@ -348,10 +391,16 @@ class Learner:
                 # advantage at all, instead of tens of degrees of RANSAC noise.
                 losses = losses.clamp_max(sc.loss_cap)
             logp_hyps = self._hypothesis_log_probs(s, runs)
+            logp_kpts, logp_matches = s.logp_kpts, s.logp_matches
+            if s.reward_surrogate is not None:
+                # reward=matches weights the key-point and match terms by the
+                # ground truth; the pose losses then train NG-RANSAC alone.
+                logp_kpts, logp_matches = logp_kpts.detach(), logp_matches.detach()
+                total = total + s.reward_surrogate
             total = total + reinforce_surrogate(
                 losses,
-                s.logp_kpts,
-                s.logp_matches,
+                logp_kpts,
+                logp_matches,
                 logp_hyps,
                 sc.baseline,
                 sc.advantage_std_floor,

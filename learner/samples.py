@@ -20,7 +20,9 @@ class PairSample:
 
     ``logp_kpts`` ``(n_X,)``, ``logp_matches`` ``(n_X, n_M)``; ``num_distinct``
     the distinct key points per image of each key-point sample; ``log_weights`` holds
-    NG-RANSAC's per-run log weights ``(k,)`` (differentiable) when it is used.
+    NG-RANSAC's per-run log weights ``(k,)`` (differentiable) when it is used;
+    ``reward_surrogate`` the pair's ground-truth reward term under
+    ``sampling.reward=matches`` (a scalar with graph; None otherwise).
     """
 
     pair_id: int
@@ -31,6 +33,7 @@ class PairSample:
     num_distinct: list[float] = field(default_factory=list)
     log_weights: list[torch.Tensor | None] = field(default_factory=list)
     replay: Replay | None = None
+    reward_surrogate: torch.Tensor | None = None
 
 
 @dataclass
@@ -48,6 +51,9 @@ class Replay:
     ngransac_inputs: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]
     # per image: the support (1, H, W) the key points were drawn from (None: all)
     support: list[torch.Tensor | None]
+    # reward=matches: the advantages of each image's key-point draws (S, N) and of
+    # each key-point sample's match draws (n_M, k), fixed when drawn
+    advantages: tuple[list[torch.Tensor], list[torch.Tensor]] | None = None
 
 
 def make_task(

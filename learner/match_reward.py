@@ -1,0 +1,137 @@
+"""DISK's reward from the ground truth (``sampling.reward=matches``).
+
+With the paper's pose reward one scalar per black-box run weighs ``log P(X)``, a
+sum over thousands of key points, and that scalar is mostly RANSAC's luck: on run
+R's pairs 86 % of one run's loss variance comes from RANSAC on matches already
+drawn and 2 % from which key points were drawn (``rfp diagnose --what reward``).
+Here every mutual-nearest-neighbour match is scored by the ground truth instead
+(DISK, Tyszkiewicz et al. 2020): loss -1 when it is a ground-truth inlier
+(``common.metrics.gt_inlier_mask`` at ``sampling.match_threshold``), else
+``false_match_penalty``. Each drawn match weights its own log-probability term by
+its loss; each drawn key point weights its own term (``keypoint_log_prob``'s
+``per_point``) by the loss of the MNN match it is in, 0 when it is in none.
+
+- The match term is unbiased: draws are i.i.d. given the key points and a draw's
+  loss depends on that draw alone.
+- The key-point term is DISK's approximation: a key point's loss also depends on
+  the other key points (they decide which matches are mutual), and that effect is
+  left out; in exchange each point's credit is its own, not a shared scalar.
+- Baselines leave the entry out (the mean of every other key point of the image's
+  samples, of every other draw of the key-point sample), so no entry is weighted
+  by its own loss.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from common.geometry import normalize_points
+from common.metrics import GT_INLIER_THRESHOLD_SQ, gt_inlier_mask
+from common.sampling import Matches
+from common.types import Pair
+
+
+def match_losses(
+    pair: Pair,
+    m0: np.ndarray,
+    m1: np.ndarray,
+    penalty: float,
+    threshold: float = math.sqrt(GT_INLIER_THRESHOLD_SQ),
+) -> np.ndarray:
+    """Losses ``(K,)`` of matches ``m0``/``m1`` ``(K, 2)`` in pixels: -1 for a
+    ground-truth inlier (Sampson distance below ``threshold``, normalised
+    coordinates), ``penalty`` for any other."""
+    inlier = gt_inlier_mask(
+        normalize_points(m0, pair.K0),
+        normalize_points(m1, pair.K1),
+        pair.T_0to1,
+        threshold**2,
+    )
+    return np.where(inlier, -1.0, penalty)
+
+
+def point_losses(
+    num_points: int, matched: torch.Tensor, losses: torch.Tensor
+) -> torch.Tensor:
+    """Losses ``(N,)`` of one sample's key points: the loss of the match that
+    holds the point (``matched`` ``(K,)`` its indices, ``losses`` ``(K,)``), 0 for
+    a point in no match."""
+    out = torch.zeros(num_points, dtype=losses.dtype, device=losses.device)
+    return out.index_copy(0, matched, losses)
+
+
+def loo_advantages(losses: torch.Tensor) -> torch.Tensor:
+    """``losses`` minus the mean of all the other entries, same shape."""
+    n = losses.numel()
+    if n < 2:
+        return torch.zeros_like(losses)
+    return losses - (losses.sum() - losses) / (n - 1)
+
+
+def shuffled(adv: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """``adv`` with its entries permuted: the shuffled-loss control of this reward
+    (the same values, no information on which point or draw earned which)."""
+    order = torch.as_tensor(rng.permutation(adv.numel()), device=adv.device)
+    return adv.flatten()[order].view_as(adv)
+
+
+def advantages(
+    pair: Pair,
+    samples: list[tuple[Matches, np.ndarray, np.ndarray, torch.Tensor]],
+    sizes: tuple[int, int],
+    penalty: float,
+    threshold: float,
+    control: np.random.Generator | None = None,
+) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """The advantages of each image's key-point draws ``(n_X, N)`` and of each
+    key-point sample's match draws ``(n_M, k)``.
+
+    Args:
+        samples: per key-point sample, its MNN list, the matches' pixels ``m0``,
+            ``m1`` ``(K, 2)`` and the draws ``(n_M, k)`` into the list.
+        sizes: the key points drawn per sample in image 0 and image 1.
+        penalty, threshold: as :func:`match_losses`.
+        control: a generator for the shuffled-loss control, which permutes each
+            image's and each sample's advantages; None: the reward itself.
+    """
+    points: tuple[list, list] = ([], [])
+    match_adv = []
+    for mnn, m0, m1, draws in samples:
+        losses = torch.as_tensor(
+            match_losses(pair, m0, m1, penalty, threshold),
+            dtype=torch.float32,
+            device=draws.device,
+        )  # (K,)
+        for side, matched in enumerate((mnn.idx0, mnn.idx1)):
+            points[side].append(point_losses(sizes[side], matched, losses))
+        match_adv.append(loo_advantages(losses[draws]))
+    kpt_adv = [loo_advantages(torch.stack(p)) for p in points]  # (n_X, N) each
+    if control is not None:
+        kpt_adv = [shuffled(a, control) for a in kpt_adv]
+        match_adv = [shuffled(a, control) for a in match_adv]
+    return kpt_adv, match_adv
+
+
+def reward_surrogate(
+    kpt_terms: list[torch.Tensor],
+    kpt_adv: list[torch.Tensor],
+    match_terms: list[torch.Tensor],
+    match_adv: list[torch.Tensor],
+) -> torch.Tensor:
+    """One pair's surrogate: per key-point sample, the sum over both images' draws
+    of advantage x log-probability term, plus the mean over its match samples of
+    the same sum over their draws; then the mean over key-point samples (as the
+    pose reward's surrogate is a mean over runs).
+
+    Args:
+        kpt_terms, kpt_adv: per image, ``(n_X, N)``.
+        match_terms, match_adv: per key-point sample, ``(n_M, k)``.
+    """
+    kpts = sum((a * t).sum(-1) for a, t in zip(kpt_adv, kpt_terms, strict=True))
+    matches = torch.stack(
+        [(a * t).sum(-1).mean() for a, t in zip(match_adv, match_terms, strict=True)]
+    )  # (n_X,)
+    return (kpts + matches).mean()

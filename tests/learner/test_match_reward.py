@@ -1,0 +1,221 @@
+"""DISK's ground-truth match reward (``sampling.reward=matches``), checked against
+hand-worked numbers and an independent recomputation of the learner's draws."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import Config, ConfigError, with_overrides
+from common.config_check import check_config
+from common.data import build_dataset
+from common.models.registry import build_backbone
+from common.types import Pair
+from learner import match_reward
+from learner.learner import Learner
+from tests.helpers.scenes import result
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+PENALTY = 0.25
+
+
+def _pair() -> Pair:
+    K = np.array([[100.0, 0, 48], [0, 100.0, 32], [0, 0, 1]])
+    T = np.eye(4)
+    T[0, 3] = 1.0  # sideways: epipolar lines are the image rows
+    image = np.zeros((64, 96, 3), np.uint8)
+    return Pair(image, image, K, K, T)
+
+
+def test_match_losses_follow_the_epipolar_geometry():
+    """Points at depth 5 seen from two cameras 1 apart sideways: a true match moves
+    by 20 px along its row; the same with 3 px across the row is false."""
+    pair = _pair()
+    X = np.array([[0.0, 0.0, 5.0], [1.0, -0.5, 5.0], [-1.0, 0.4, 5.0]])
+    m0 = (pair.K0 @ X.T).T
+    m1 = (pair.K1 @ (X + pair.T_0to1[:3, 3]).T).T
+    m0, m1 = m0[:, :2] / m0[:, 2:], m1[:, :2] / m1[:, 2:]
+    assert np.allclose(m1 - m0, [20.0, 0.0])
+    m1[2, 1] += 3.0
+    losses = match_reward.match_losses(pair, m0, m1, PENALTY)
+    assert losses.tolist() == [-1.0, -1.0, PENALTY]
+
+
+def test_point_losses_and_leave_one_out_by_hand():
+    losses = torch.tensor([-1.0, PENALTY])
+    points = match_reward.point_losses(5, torch.tensor([3, 0]), losses)
+    assert points.tolist() == [PENALTY, 0.0, 0.0, -1.0, 0.0]
+    adv = match_reward.loo_advantages(torch.tensor([[1.0, 2.0], [3.0, 6.0]]))
+    # each entry minus the mean of the other three
+    expected = [[1 - 11 / 3, 2 - 10 / 3], [3 - 9 / 3, 6 - 6 / 3]]
+    assert torch.allclose(adv, torch.tensor(expected))
+    assert match_reward.loo_advantages(torch.tensor([4.0])).tolist() == [0.0]
+
+
+def _config(**train) -> Config:
+    return with_overrides(
+        Config(),
+        model=dict(backbone="xfeat"),
+        data=dict(image_height=96, image_width=128, synthetic_pairs=1),
+        sampling=dict(
+            num_keypoints=200,
+            keypoint_samples=3,
+            match_samples=2,
+            reward="matches",
+            false_match_penalty=PENALTY,
+        ),
+        estimator=dict(name="poselib"),
+        train=dict(device="cpu", workers=0, val_every=0, **train),
+    )
+
+
+def _sample(cfg: Config, graph: bool, leaves: bool = False):
+    """One pair's sample from a fresh learner (the same draws for the same seed)."""
+    model, _ = build_backbone(cfg.model)
+    learner = Learner(cfg, model, "cpu")
+    if leaves:
+        learner.logit_leaves = []
+    pair = build_dataset(cfg.data, "train")[0]
+    samples, tasks = learner.sample([pair], graph=graph)
+    return learner, pair, samples[0], tasks
+
+
+def _sampson_sq(p0: np.ndarray, p1: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Squared Sampson errors of normalised points ``(K, 2)``, from ``E = [t]x R``."""
+    R, t = T[:3, :3], T[:3, 3] / np.linalg.norm(T[:3, 3])
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    E = tx @ R
+    h0 = np.c_[p0, np.ones(len(p0))]
+    h1 = np.c_[p1, np.ones(len(p1))]
+    Ex0, Etx1 = h0 @ E.T, h1 @ E
+    num = np.einsum("ij,ij->i", h1, Ex0) ** 2
+    return num / (Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2)
+
+
+def _independent_advantages(pair: Pair, replay, width: int):
+    """The advantages recomputed from the draws with loops: Sampson errors from
+    E, point losses by hand, each entry minus the mean of all the others."""
+    Kinv = [np.linalg.inv(pair.K0), np.linalg.inv(pair.K1)]
+    point_losses = [[], []]
+    match_adv = []
+    for x, ((i0, i1), draws) in enumerate(zip(replay.mnn, replay.draws, strict=True)):
+        pix = [
+            np.stack([idx[x].numpy() % width, idx[x].numpy() // width], 1)
+            for idx in replay.kpt_idx
+        ]
+        norm = [
+            (np.c_[p, np.ones(len(p))] @ k.T)[:, :2]
+            for p, k in zip(pix, Kinv, strict=True)
+        ]
+        sq = _sampson_sq(norm[0][i0.numpy()], norm[1][i1.numpy()], pair.T_0to1)
+        losses = np.where(sq < 1e-6, -1.0, PENALTY)
+        for side, matched in enumerate((i0.numpy(), i1.numpy())):
+            row = np.zeros(len(pix[side]))
+            for m, i in enumerate(matched):
+                row[i] = losses[m]
+            point_losses[side].append(row)
+        drawn = losses[draws.numpy()]
+        match_adv.append(_loo(drawn))
+    return [_loo(np.stack(p)) for p in point_losses], match_adv
+
+
+def _loo(values: np.ndarray) -> np.ndarray:
+    flat = values.ravel()
+    out = [v - (flat.sum() - v) / (flat.size - 1) for v in flat]
+    return np.array(out).reshape(values.shape)
+
+
+def test_advantages_match_an_independent_recomputation():
+    cfg = _config()
+    _, pair, s, _ = _sample(cfg, graph=False)
+    kpt_adv, match_adv = s.replay.advantages
+    ref_kpts, ref_matches = _independent_advantages(pair, s.replay, 128)
+    assert any((a > 0).any() for a in ref_kpts), "no true match to test with"
+    for got, ref in zip(kpt_adv + match_adv, ref_kpts + ref_matches, strict=True):
+        assert got.shape == ref.shape
+        assert np.allclose(got.numpy(), ref, atol=1e-6)
+
+
+def test_keypoint_gradient_is_each_points_advantage_on_its_own_term():
+    """With i.i.d. draws over the whole image, the surrogate's gradient with
+    respect to pixel p's log-score is ``(1/n_X) sum_x [sum_i a_xi 1(x_i = p) -
+    (sum_i a_xi) P(p)]``, from ``log P(x) = L(x) - logsumexp(L)``."""
+    cfg = _config()
+    _, pair, replayed, _ = _sample(cfg, graph=False)
+    learner, _, s, _ = _sample(cfg, graph=True, leaves=True)
+    kpt_adv, _ = _independent_advantages(pair, replayed.replay, 128)
+    s.reward_surrogate.backward()
+    nX = cfg.sampling.keypoint_samples
+    for side in range(2):
+        leaf = learner.logit_leaves[side]  # (1, H, W)
+        P = torch.softmax(leaf.detach().flatten(), 0).numpy()
+        idx = replayed.replay.kpt_idx[side].numpy()  # (n_X, N)
+        expected = np.zeros_like(P, dtype=np.float64)
+        for x in range(nX):
+            np.add.at(expected, idx[x], kpt_adv[side][x])
+            expected -= kpt_adv[side][x].sum() * P
+        got = leaf.grad.flatten().numpy()
+        assert np.allclose(got, expected / nX, atol=1e-5)
+
+
+def test_replay_rebuilds_the_same_surrogate():
+    """A sample drawn without a graph (``max_staleness=1``) rebuilds the surrogate
+    of the same draws under unchanged weights."""
+    cfg = _config()
+    learner, _, replayed, _ = _sample(cfg, graph=False)
+    _, _, s, _ = _sample(cfg, graph=True)
+    rebuilt = learner.rebuild(replayed)
+    assert torch.allclose(rebuilt.reward_surrogate, s.reward_surrogate, atol=1e-5)
+
+
+def test_the_pose_losses_leave_the_feature_terms_alone():
+    """Under reward=matches the black box's losses train NG-RANSAC only: the
+    feature network's gradient is that of the ground-truth term, whatever the
+    pose losses are."""
+    cfg = _config()
+    grads = []
+    for loss in (0.0, 30.0):
+        learner, _, s, tasks = _sample(cfg, graph=True)
+        results = [
+            dataclasses.replace(
+                result(loss + i, loss + i), pair_id=t.pair_id, run_id=t.run_id
+            )
+            for i, t in enumerate(tasks)
+        ]
+        learner.backward([s], results)
+        grads.append(_grads(learner.model))
+    reference = _sample(cfg, graph=True)
+    reference[2].reward_surrogate.backward()
+    assert grads[0].abs().sum() > 0
+    assert torch.equal(grads[0], grads[1])
+    assert torch.allclose(grads[0], _grads(reference[0].model))
+
+
+def _grads(model: torch.nn.Module) -> torch.Tensor:
+    """Every gradient of ``model`` in one vector, zeros for parameters without."""
+    return torch.cat(
+        [
+            (p.grad if p.grad is not None else torch.zeros_like(p)).flatten()
+            for p in model.parameters()
+        ]
+    )
+
+
+def test_the_control_permutes_the_advantages():
+    cfg = _config()
+    _, _, real, _ = _sample(cfg, graph=False)
+    _, _, ctrl, _ = _sample(with_overrides(cfg, train=dict(shuffle_losses=True)), False)
+    for a, b in zip(*(s.replay.advantages[0] for s in (real, ctrl)), strict=True):
+        assert torch.equal(a.flatten().sort().values, b.flatten().sort().values)
+        assert not torch.equal(a, b)
+
+
+def test_unknown_reward_is_refused_with_the_choices():
+    bad = with_overrides(Config(), sampling=dict(reward="inliers"))
+    message = "sampling.reward: 'inliers' is not one of matches, pose"
+    with pytest.raises(ConfigError, match=message):
+        check_config(bad)
