@@ -241,6 +241,10 @@ def run_arm(
 
     torch.set_num_threads(1)
     config = load_config(None, overrides)
+    if control and config.sampling.reward == "matches":
+        # The ground-truth reward is the learner's own; its control permutes
+        # that reward's advantages (train.shuffle_losses), not the pose losses.
+        config = with_overrides(config, train=dict(shuffle_losses=True))
     eval_config = with_overrides(config, sampling=eval_sampling)
     datasets = {s: build_dataset(config.data, s) for s in ("train", "val")}
     splits = {s: [d[i] for i in range(len(d))] for s, d in datasets.items()}
