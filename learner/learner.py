@@ -17,12 +17,9 @@ import torch
 from common import sampling
 from common.config import Config
 from common.detection import candidate_mask, image_to_tensor, strongest_mask
-from common.geometry import normalize_points
-from common.guided_ransac import hypothesis_pool_log_prob
 from common.models.base import FeatureNet
-from common.models.ngransac import ngransac_inputs
 from common.types import Pair, RolloutResult, RolloutTask
-from learner import match_reward
+from learner import match_reward, ngransac_terms
 from learner.optim import grad_norm, make_optimizer, trainable_parameters
 from learner.reinforce import reinforce_surrogate
 from learner.samples import PairSample, Replay, make_task, sample_metrics
@@ -152,9 +149,7 @@ class Learner:
             logp_matches.append(match_terms[-1].sum(-1))
         log_weights: list[torch.Tensor | None] = []
         for (m0, m1, ratio), draws in zip(r.ngransac_inputs, r.draws, strict=True):
-            weights = self._ngransac_log_weights(
-                r.pair, m0, m1, ratio, draws.cpu().numpy()
-            )
+            weights = self._log_weights(r.pair, m0, m1, ratio, draws.cpu().numpy())
             log_weights += [None] * nM if weights is None else list(weights)
         surrogate = None
         if r.advantages is not None:
@@ -274,7 +269,7 @@ class Learner:
                 match_terms.append(draw_terms)
             ratio = None if mnn.ratio is None else mnn.ratio.cpu().numpy()
             draws_np = draws.cpu().numpy()
-            weights = self._ngransac_log_weights(pair, m0, m1, ratio, draws_np)
+            weights = self._log_weights(pair, m0, m1, ratio, draws_np)
             if replay is not None:
                 replay.mnn.append((mnn.idx0, mnn.idx1))
                 replay.draws.append(draws)
@@ -289,23 +284,19 @@ class Learner:
         advantages, surrogate = None, None
         if sc.reward == "matches":
             tc = self.config.train
-            control = (
-                np.random.default_rng([tc.seed, seed_step, pair_id, 0x5EED])
-                if tc.shuffle_losses
-                else None
-            )
-            sizes = (idx0.shape[1], idx1.shape[1])
             advantages = match_reward.advantages(
                 pair,
                 gt_lists,
-                sizes,
+                (idx0.shape[1], idx1.shape[1]),
                 sc.false_match_penalty,
                 sc.match_threshold,
-                control,
+                # The control's permutation: its own stream, apart from the runs'.
+                np.random.default_rng([tc.seed, seed_step, pair_id, 0x5EED])
+                if tc.shuffle_losses
+                else None,
             )
-            kpt_adv, match_adv = advantages
             surrogate = match_reward.reward_surrogate(
-                [terms0, terms1], kpt_adv, match_terms, match_adv
+                [terms0, terms1], advantages[0], match_terms, advantages[1]
             )
             if replay is not None:
                 replay.advantages = advantages
@@ -324,28 +315,10 @@ class Learner:
         )
         return sample, tasks
 
-    def _ngransac_log_weights(
-        self,
-        pair: Pair,
-        m0: np.ndarray,
-        m1: np.ndarray,
-        ratio: np.ndarray | None,
-        draws: np.ndarray,
-    ) -> torch.Tensor | None:
-        """NG-RANSAC log weights ``(n_M, k)`` for one key-point sample's runs, one
-        batched forward (all its runs have the same k); None without NG-RANSAC.
-
-        Also None for k < 2, which the network's instance norm cannot take: such a
-        run samples uniformly and fails on the count anyway (5 are needed).
-        """
-        if self.ngransac is None or draws.shape[1] < 2:
-            return None
-        p0 = normalize_points(m0, pair.K0)[draws]  # (n_M, k, 2)
-        p1 = normalize_points(m1, pair.K1)[draws]
-        r = ratio[draws]  # (n_M, k)
-        inputs = ngransac_inputs(p0, p1, r).to(self.device)  # (n_M, 5, k, 1)
-        self.ngransac.train(self.opt_ngransac is not None)
-        return self.ngransac(inputs)  # (n_M, k)
+    def _log_weights(self, pair, m0, m1, ratio, draws) -> torch.Tensor | None:
+        return ngransac_terms.log_weights(
+            self.ngransac, pair, m0, m1, ratio, draws, self.opt_ngransac is not None
+        )
 
     def _task_seed(self, step: int, pair_id: int, run_id: int) -> int:
         ss = np.random.SeedSequence([self.config.train.seed, step, pair_id, run_id])
@@ -390,7 +363,13 @@ class Learner:
                 # A pair whose runs all fail beyond the cap then gives no
                 # advantage at all, instead of tens of degrees of RANSAC noise.
                 losses = losses.clamp_max(sc.loss_cap)
-            logp_hyps = self._hypothesis_log_probs(s, runs)
+            logp_hyps = (
+                ngransac_terms.hypothesis_log_probs(
+                    s.log_weights, runs, (nX, nM), self.device
+                )
+                if self.opt_ngransac is not None and s.log_weights
+                else None
+            )
             logp_kpts, logp_matches = s.logp_kpts, s.logp_matches
             if s.reward_surrogate is not None:
                 # reward=matches weights the key-point and match terms by the
@@ -430,22 +409,6 @@ class Learner:
         if self.opt_ngransac is not None:
             metrics["learner/lr_ngransac"] = self.opt_ngransac.param_groups[0]["lr"]
         return metrics
-
-    def _hypothesis_log_probs(
-        self, sample: PairSample, runs: list[RolloutResult]
-    ) -> torch.Tensor | None:
-        if self.opt_ngransac is None or not sample.log_weights:
-            return None
-        sc = self.config.sampling
-        values = []
-        for lw, r in zip(sample.log_weights, runs, strict=True):
-            if lw is None or r.counts is None or len(r.counts) != len(lw):
-                values.append(torch.zeros((), device=self.device))
-                continue
-            # The numpy counts go in as they are: hypothesis_pool_log_prob moves them
-            # to lw's device (np.asarray of a CUDA tensor would raise).
-            values.append(hypothesis_pool_log_prob(lw, r.counts))
-        return torch.stack(values).view(sc.keypoint_samples, sc.match_samples)
 
     # -------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
