@@ -28,10 +28,11 @@ import numpy as np
 from common.geometry import (
     essential_from_pose,
     nearest_rotation,
+    normalize_points,
     pose_error,
     sampson_error_sq,
 )
-from common.types import EstimateResult
+from common.types import EstimateResult, Pair
 
 #: Error given to a pair without a pose (no model, too few matches, cv2.error).
 FAILURE_ERROR_DEG = 180.0
@@ -136,6 +137,18 @@ def gt_inlier_mask(
     t = t / max(np.linalg.norm(t), 1e-12)
     E = essential_from_pose(T[:3, :3], t)
     return sampson_error_sq(pts0, pts1, E) < threshold_sq
+
+
+def pair_gt_inlier_mask(
+    pair: Pair,
+    m0: np.ndarray,
+    m1: np.ndarray,
+    threshold_sq: float = GT_INLIER_THRESHOLD_SQ,
+) -> np.ndarray:
+    """:func:`gt_inlier_mask` of the pixel matches ``m0``/``m1`` ``(K, 2)`` of
+    ``pair``, each image's points normalised by its own K."""
+    x0, x1 = normalize_points(m0, pair.K0), normalize_points(m1, pair.K1)
+    return gt_inlier_mask(x0, x1, pair.T_0to1, threshold_sq)
 
 
 def ratio(num: float, den: float) -> float:

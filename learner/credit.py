@@ -45,8 +45,7 @@ import torch.nn.functional as F
 from common import sampling
 from common.bootstrap import bootstrap_statistic, percentile_interval
 from common.config import Config
-from common.geometry import normalize_points
-from common.metrics import gt_inlier_mask
+from common.metrics import pair_gt_inlier_mask
 from common.models.registry import build_backbone
 from common.types import Pair
 from learner.control import shuffle_losses
@@ -92,7 +91,7 @@ def candidate_labels(learner: Learner, pair: Pair) -> list[dict[str, np.ndarray]
     """Per image, per binning: ``(H * W,)`` group of each pixel, -1 off the
     support training draws from (the same weights, so the same support) and,
     for ``match``, beyond the strongest ``MATCH_CANDIDATES``."""
-    images, Ks = (pair.image0, pair.image1), (pair.K0, pair.K1)
+    images = (pair.image0, pair.image1)
     idx, descs, out = [], [], []
     # The mode Learner.sample draws in, whatever the caller left.
     learner.model.train(learner.opt_features is not None)
@@ -124,9 +123,7 @@ def candidate_labels(learner: Learner, pair: Pair) -> list[dict[str, np.ndarray]
         sampling.index_to_pixel(idx[i][sel], W[i]).numpy()
         for i, sel in ((0, mnn.idx0), (1, mnn.idx1))
     ]
-    gt = gt_inlier_mask(
-        normalize_points(pts[0], Ks[0]), normalize_points(pts[1], Ks[1]), pair.T_0to1
-    )
+    gt = pair_gt_inlier_mask(pair, pts[0], pts[1])
     for i, sel in ((0, mnn.idx0), (1, mnn.idx1)):
         lab = np.full(out[i]["rank"].shape, -1, np.int64)
         lab[idx[i].numpy()] = 2

@@ -6,7 +6,7 @@ R's pairs 86 % of one run's loss variance comes from RANSAC on matches already
 drawn and 2 % from which key points were drawn (``rfp diagnose --what reward``).
 Here every mutual-nearest-neighbour match is scored by the ground truth instead
 (DISK, Tyszkiewicz et al. 2020): loss -1 when it is a ground-truth inlier
-(``common.metrics.gt_inlier_mask`` at ``sampling.match_threshold``), else
+(``common.metrics.pair_gt_inlier_mask`` at ``sampling.match_threshold``), else
 ``false_match_penalty``. Each drawn match weights its own log-probability term by
 its loss; each drawn key point weights its own term (``keypoint_log_prob``'s
 ``per_point``) by the loss of the MNN match it is in, 0 when it is in none.
@@ -28,8 +28,7 @@ import math
 import numpy as np
 import torch
 
-from common.geometry import normalize_points
-from common.metrics import GT_INLIER_THRESHOLD_SQ, gt_inlier_mask
+from common.metrics import GT_INLIER_THRESHOLD_SQ, pair_gt_inlier_mask
 from common.sampling import Matches
 from common.types import Pair
 
@@ -44,12 +43,7 @@ def match_losses(
     """Losses ``(K,)`` of matches ``m0``/``m1`` ``(K, 2)`` in pixels: -1 for a
     ground-truth inlier (Sampson distance below ``threshold``, normalised
     coordinates), ``penalty`` for any other."""
-    inlier = gt_inlier_mask(
-        normalize_points(m0, pair.K0),
-        normalize_points(m1, pair.K1),
-        pair.T_0to1,
-        threshold**2,
-    )
+    inlier = pair_gt_inlier_mask(pair, m0, m1, threshold**2)
     return np.where(inlier, -1.0, penalty)
 
 

@@ -14,9 +14,10 @@ from common.metrics import (
     estimate_error,
     gt_inlier_mask,
     mean_summary,
+    pair_gt_inlier_mask,
     scene_summary,
 )
-from common.types import EstimateResult
+from common.types import EstimateResult, Pair
 
 ERRORS = [1.0, 3.0, 7.0, 12.0, 180.0]
 
@@ -160,6 +161,22 @@ def test_gt_inlier_mask_on_projected_points():
     mask = gt_inlier_mask(pts0, pts1 + np.array([0.0, 0.02]), _T(R, t))
     assert gt_inlier_mask(pts0, pts1, _T(R, t)).all()
     assert mask.sum() < 5  # a 0.02 shift (20x the threshold) breaks nearly all
+
+
+def test_pair_gt_inlier_mask_normalises_each_image_by_its_own_K():
+    # R = I, t = (1, 0, 0) as above: the test reads |y0 - y1| in normalised
+    # coordinates, 1.414e-3 at most. Image 1 has 4x image 0's focal length, so
+    # 0.4 px in y is 1e-3 there (inlier) and 4e-3 in image 0 (not).
+    K0 = np.array([[100.0, 0, 50], [0, 100.0, 40], [0, 0, 1]])
+    K1 = np.array([[400.0, 0, 60], [0, 400.0, 30], [0, 0, 1]])
+    img = np.zeros((8, 8, 3), np.uint8)
+    pair = Pair(img, img, K0, K1, _T(np.eye(3), [1.0, 0.0, 0.0]))
+    x = np.array([[0.1, 0.2], [0.1, 0.2], [-0.3, 0.1]])  # normalised, both images
+    m0 = x * 100.0 + [50, 40]
+    m1 = x * 400.0 + [60, 30]
+    m1[1, 1] += 0.4
+    m0[2, 1] += 0.4
+    assert pair_gt_inlier_mask(pair, m0, m1).tolist() == [True, True, False]
 
 
 def _record(error, failed, k0, k1, matches, inliers, gt):
