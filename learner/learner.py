@@ -315,7 +315,16 @@ class Learner:
         )
         return sample, tasks
 
-    def _log_weights(self, pair, m0, m1, ratio, draws) -> torch.Tensor | None:
+    def _log_weights(
+        self,
+        pair: Pair,
+        m0: np.ndarray,
+        m1: np.ndarray,
+        ratio: np.ndarray | None,
+        draws: np.ndarray,
+    ) -> torch.Tensor | None:
+        """NG-RANSAC's log weights ``(n_M, k)`` of one key-point sample's runs,
+        in training mode while its optimiser runs (``ngransac_terms``)."""
         return ngransac_terms.log_weights(
             self.ngransac, pair, m0, m1, ratio, draws, self.opt_ngransac is not None
         )
