@@ -18,8 +18,7 @@ from common.data.augment import (
     pair_augmentation,
 )
 from common.detection import detect, match_detections
-from common.geometry import normalize_points
-from common.metrics import gt_inlier_mask
+from common.metrics import pair_gt_inlier_mask
 from common.models.registry import build_backbone
 from common.types import Pair
 from learner.step import PairStream
@@ -139,8 +138,7 @@ def gt_share(model, pair: Pair) -> float:
     det0, det1 = detect(model, pair.image0), detect(model, pair.image1)
     m = match_detections(det0, det1)
     kpts0, kpts1 = det0.kpts[m.idx0].numpy(), det1.kpts[m.idx1].numpy()
-    x0, x1 = normalize_points(kpts0, pair.K0), normalize_points(kpts1, pair.K1)
-    return float(gt_inlier_mask(x0, x1, pair.T_0to1).mean())
+    return float(pair_gt_inlier_mask(pair, kpts0, kpts1).mean())
 
 
 def test_a_real_pair_keeps_its_ground_truth_after_augmentation():
