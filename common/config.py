@@ -23,7 +23,7 @@ class ConfigError(ValueError):
 
 #: ``sampling.baseline``: the REINFORCE baselines (learner.reinforce).
 BASELINES = ("mean", "loo")
-#: ``sampling.candidates``: where key points are drawn (learner.Learner._forward).
+#: ``sampling.candidates``: where key points are drawn (learner/policy.py).
 CANDIDATES = ("image", "test", "rank")
 #: ``sampling.reward``: what the key-point and match terms are weighted by
 #: (learner.match_reward).

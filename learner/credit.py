@@ -8,8 +8,8 @@ and against a control.
 
 For one estimate (one training step's ``n_X x n_M`` runs of one pair), the
 surrogate's gradient with respect to each pixel's log-score ``L(x)`` (a leaf cut
-from the weights, ``Learner.logit_leaves``) is ``g(x)``; the **pull** of a group
-``b`` of candidates is ``-sum_{x in b} g(x)``: the rate at which the pair's
+from the weights, ``KeypointPolicy.logit_leaves``) is ``g(x)``; the **pull** of a
+group ``b`` of candidates is ``-sum_{x in b} g(x)``: the rate at which the pair's
 expected (capped) loss falls, in degrees, per unit raise of the group's
 log-scores. Positive: the reward wants more key points there. The pulls of a
 partition of the support sum to zero (the density is normalised; the spread's
@@ -97,7 +97,7 @@ def candidate_labels(learner: Learner, pair: Pair) -> list[dict[str, np.ndarray]
     learner.model.train(learner.opt_features is not None)
     with torch.no_grad():
         for image in images:
-            log_density, desc_map, support = learner._forward(image)
+            log_density, desc_map, support = learner.policy.forward(image)
             ld = log_density[0]  # (H * W,)
             keep = torch.isfinite(ld)
             flat = torch.nonzero(keep)[:, 0]  # (N,)
@@ -107,7 +107,9 @@ def candidate_labels(learner: Learner, pair: Pair) -> list[dict[str, np.ndarray]
             order = torch.argsort(ld[flat], descending=True)
             top = flat[order[:MATCH_CANDIDATES]]
             idx.append(top)
-            descs.append(learner._describe(desc_map, top[None], image.shape[1])[0])
+            descs.append(
+                learner.policy.describe(desc_map, top[None], image.shape[1])[0]
+            )
             labels = {}
             for name, key in (
                 ("rank", -ld[flat].double().numpy()),
@@ -141,12 +143,12 @@ def pixel_credit(
     runs and the control's permutation."""
     sc = learner.config.sampling
     nX, nM = sc.keypoint_samples, sc.match_samples
-    learner.logit_leaves = []
+    learner.policy.logit_leaves = []
     try:
         samples, tasks = learner.sample([pair], [0], step=step)
-        leaves = learner.logit_leaves
+        leaves = learner.policy.logit_leaves
     finally:
-        learner.logit_leaves = None
+        learner.policy.logit_leaves = None
     results = blackbox.run(tasks)
     arms = {
         "reward": _capped(results, nX * nM, sc.loss_cap),

@@ -9,18 +9,17 @@ released by :meth:`Learner.update`.
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import numpy as np
 import torch
 
 from common import sampling
 from common.config import Config
-from common.detection import candidate_mask, image_to_tensor, strongest_mask
 from common.models.base import FeatureNet
 from common.types import Pair, RolloutResult, RolloutTask
 from learner import match_reward, ngransac_terms
 from learner.optim import grad_norm, make_optimizer, trainable_parameters
+from learner.policy import KeypointPolicy, clock
 from learner.reinforce import reinforce_surrogate
 from learner.samples import PairSample, Replay, make_task, sample_metrics
 from learner.snr import RunningSNR, flat_group_grads
@@ -76,11 +75,7 @@ class Learner:
         self.step = 0
         self.policy_version = 0
         self.timings = {"forward": 0.0, "sampling": 0.0}
-        # A list: every forward's log-score map ``(1, H, W)`` enters the graph as
-        # a fresh leaf appended here, cut from the weights, so a surrogate's
-        # gradient with respect to it is the reward's pull on each pixel
-        # (``rfp diagnose --what credit``, learner/credit.py). None in training.
-        self.logit_leaves: list[torch.Tensor] | None = None
+        self.policy = KeypointPolicy(self.model, config.sampling, self.generator)
 
     # ----------------------------------------------------------------- sampling
     def sample(
@@ -102,8 +97,8 @@ class Learner:
         the coming one. ``self.timings`` then holds the seconds spent in the
         forward passes and in the rest (sampling, descriptors, MNN, tasks).
         """
-        t0 = self._clock()
-        self.timings = {"forward": 0.0, "sampling": 0.0}
+        t0 = clock(self.device)
+        self.policy.forward_seconds = 0.0
         self.model.train(self.opt_features is not None)
         pair_ids = pair_ids if pair_ids is not None else list(range(len(pairs)))
         if len(set(pair_ids)) != len(pair_ids):
@@ -117,7 +112,9 @@ class Learner:
                 s, t = self._sample_pair(pair, pid, seed_step, keep_replay=not graph)
                 samples.append(s)
                 tasks.extend(t)
-        self.timings["sampling"] = self._clock() - t0 - self.timings["forward"]
+        forward = self.policy.forward_seconds
+        total = clock(self.device) - t0
+        self.timings = {"forward": forward, "sampling": total - forward}
         return samples, tasks
 
     def rebuild(self, sample: PairSample) -> PairSample:
@@ -127,19 +124,10 @@ class Learner:
         if r is None:
             return sample
         nM = self.config.sampling.match_samples
-        terms, descs = [], []
         images = (r.pair.image0, r.pair.image1)
-        replacement = self.config.sampling.replacement
-        for image, idx, support in zip(images, r.kpt_idx, r.support, strict=True):
-            # The support the draws came from, not today's: the draws' probability
-            # is conditional on it, and a drawn pixel may have left today's.
-            log_density, desc_map, _ = self._forward(image, support)
-            terms.append(
-                sampling.keypoint_log_prob(
-                    log_density, idx[None], replacement, per_point=True
-                )[0]
-            )  # (S, N)
-            descs.append(self._describe(desc_map, idx, image.shape[1]))
+        terms, descs = zip(
+            *map(self.policy.redraw, images, r.kpt_idx, r.support), strict=True
+        )
         logp_matches, match_terms = [], []
         for x, ((i0, i1), draws) in enumerate(zip(r.mnn, r.draws, strict=True)):
             # The MNN list as drawn, with today's distances: the same formula as
@@ -155,7 +143,7 @@ class Learner:
         if r.advantages is not None:
             kpt_adv, match_adv = r.advantages
             surrogate = match_reward.reward_surrogate(
-                terms, kpt_adv, match_terms, match_adv
+                list(terms), kpt_adv, match_terms, match_adv
             )
         return dataclasses.replace(
             sample,
@@ -166,84 +154,14 @@ class Learner:
             reward_surrogate=surrogate,
         )
 
-    def _forward(
-        self, image: np.ndarray, support: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """Per-pixel key-point log-density ``(1, H * W)``, descriptor map and the
-        support ``(1, H, W)`` it is normalised over (None: the whole image).
-
-        With ``sampling.candidates=test`` (``rank``) and no ``support`` given, the
-        support is the test procedure's candidates (the strongest
-        ``num_candidates`` NMS maxima) under these weights. It is a step function
-        of the weights, held fixed: the gradient is that of the draws' probability
-        given the candidate set.
-        """
-        t0 = self._clock()
-        score, desc_map = self.model(image_to_tensor(image, self.device))
-        self.timings["forward"] += self._clock() - t0
-        size = image.shape[:2]
-        logits = self.model.keypoint_logits(score, size)  # (1, H, W)
-        if self.logit_leaves is not None:
-            logits = logits.detach().requires_grad_(True)
-            self.logit_leaves.append(logits)
-        sc = self.config.sampling
-        if support is None and sc.candidates in ("test", "rank"):
-            with torch.no_grad():
-                det = self.model.detection_scores(score, size)  # (1, H, W)
-                if sc.candidates == "test":
-                    support = candidate_mask(det, self.model.test_threshold)
-                else:
-                    maxima = candidate_mask(det, None)
-                    support = strongest_mask(det, maxima, sc.num_candidates)
-        log_density = sampling.keypoint_log_density(
-            logits, support, sc.freeze_spread, sc.spread
-        )
-        return log_density, desc_map, support
-
-    def _describe(
-        self, desc_map: torch.Tensor, idx: torch.Tensor, width: int
-    ) -> torch.Tensor:
-        """Descriptors ``(S, N, D)`` of the key points ``idx`` ``(S, N)``."""
-        S, N = idx.shape
-        kpts = sampling.index_to_pixel(idx, width)  # (S, N, 2)
-        desc = self.model.describe(desc_map, kpts.reshape(1, -1, 2))  # (1, S * N, D)
-        return desc.view(S, N, -1)
-
-    def _describe_samples(
-        self, image: np.ndarray, num_samples: int
-    ) -> tuple[
-        torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None
-    ]:
-        """Draw key points of one image: flat indices ``(S, N)``, ``kpts (S, N, 2)``,
-        ``desc (S, N, D)``, each draw's log-probability term ``(S, N)`` (their sum
-        is ``log P(X)``) and the support drawn from (None: the whole image)."""
-        log_density, desc_map, support = self._forward(image)
-        sc = self.config.sampling
-        idx = sampling.sample_keypoints(
-            log_density, num_samples, sc.num_keypoints, self.generator, sc.replacement
-        )  # (1, S, N)
-        terms = sampling.keypoint_log_prob(
-            log_density, idx, sc.replacement, per_point=True
-        )[0]  # (S, N)
-        kpts = sampling.index_to_pixel(idx[0], image.shape[1])  # (S, N, 2)
-        desc = self._describe(desc_map, idx[0], image.shape[1])
-        return idx[0], kpts, desc, terms, support
-
-    def _clock(self) -> float:
-        # CUDA runs asynchronously: synchronise so forward time is not charged to
-        # whatever waits next.
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        return time.perf_counter()
-
     def _sample_pair(
         self, pair: Pair, pair_id: int, seed_step: int, keep_replay: bool
     ) -> tuple[PairSample, list[RolloutTask]]:
         sc = self.config.sampling
         nX, nM = sc.keypoint_samples, sc.match_samples
         version = self.policy_version
-        idx0, kpts0, desc0, terms0, sup0 = self._describe_samples(pair.image0, nX)
-        idx1, kpts1, desc1, terms1, sup1 = self._describe_samples(pair.image1, nX)
+        idx0, kpts0, desc0, terms0, sup0 = self.policy.draw(pair.image0, nX)
+        idx1, kpts1, desc1, terms1, sup1 = self.policy.draw(pair.image1, nX)
         replay = (
             Replay(pair, [idx0, idx1], [], [], [], [sup0, sup1])
             if keep_replay

@@ -70,7 +70,7 @@ def test_labels_partition_the_support_and_pulls_of_a_partition_sum_to_zero(setup
     learner = Learner(config, model)
     labels = credit.candidate_labels(learner, pair)
     with torch.no_grad():
-        ld = learner._forward(pair.image0)[0][0].numpy()
+        ld = learner.policy.forward(pair.image0)[0][0].numpy()
     support = np.isfinite(ld)
     for name, groups in credit.BINS.items():
         lab = labels[0][name]
@@ -171,7 +171,7 @@ def test_match_binning_reads_the_strongest_candidates_when_every_pixel_is_one():
     learner = Learner(config, build_backbone(config.model)[0])
     labels = credit.candidate_labels(learner, pair)
     with torch.no_grad():
-        ld = learner._forward(pair.image0)[0][0].numpy()
+        ld = learner.policy.forward(pair.image0)[0][0].numpy()
     assert (labels[0]["rank"] >= 0).all()  # every pixel is drawn from
     read = labels[0]["match"] >= 0
     assert read.sum() == credit.MATCH_CANDIDATES < ld.size

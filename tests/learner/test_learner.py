@@ -202,8 +202,8 @@ def test_spread_sets_the_density_the_learner_draws_from():
     pair = build_dataset(plain_cfg.data, "train")[0]
     plain, spread = Learner(plain_cfg, model, "cpu"), Learner(spread_cfg, model, "cpu")
     with torch.no_grad():
-        ld_plain, _, support = plain._forward(pair.image0)
-        ld_spread, _, _ = spread._forward(pair.image0, support)
+        ld_plain, _, support = plain.policy.forward(pair.image0)
+        ld_spread, _, _ = spread.policy.forward(pair.image0, support)
     keep = support.flatten()
     v = ld_plain[0, keep].double()
     z = T * (v - v.mean()) / v.std(correction=0)

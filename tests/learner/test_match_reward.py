@@ -78,7 +78,7 @@ def _sample(cfg: Config, graph: bool, leaves: bool = False):
     model, _ = build_backbone(cfg.model)
     learner = Learner(cfg, model, "cpu")
     if leaves:
-        learner.logit_leaves = []
+        learner.policy.logit_leaves = []
     pair = build_dataset(cfg.data, "train")[0]
     samples, tasks = learner.sample([pair], graph=graph)
     return learner, pair, samples[0], tasks
@@ -151,7 +151,7 @@ def test_keypoint_gradient_is_each_points_advantage_on_its_own_term():
     s.reward_surrogate.backward()
     nX = cfg.sampling.keypoint_samples
     for side in range(2):
-        leaf = learner.logit_leaves[side]  # (1, H, W)
+        leaf = learner.policy.logit_leaves[side]  # (1, H, W)
         P = torch.softmax(leaf.detach().flatten(), 0).numpy()
         idx = replayed.replay.kpt_idx[side].numpy()  # (n_X, N)
         expected = np.zeros_like(P, dtype=np.float64)
