@@ -11,6 +11,7 @@ from pathlib import Path
 from common.config import (
     BASELINES,
     CANDIDATES,
+    KEYPOINT_CREDITS,
     REWARDS,
     WANDB_MODES,
     Config,
@@ -47,6 +48,7 @@ def config_problems(config: Config) -> list[str]:
         _choice("sampling.baseline", s.baseline, BASELINES),
         _choice("sampling.candidates", s.candidates, CANDIDATES),
         _choice("sampling.reward", s.reward, REWARDS),
+        _choice("sampling.keypoint_credit", s.keypoint_credit, KEYPOINT_CREDITS),
         _choice("estimator.name", e.name, estimator_names()),
         _choice("wandb.mode", w.mode, WANDB_MODES),
     ]

@@ -212,6 +212,7 @@ class Learner:
                 np.random.default_rng([tc.seed, seed_step, pair_id, 0x5EED])
                 if tc.shuffle_losses
                 else None,
+                sc.keypoint_credit,
             )
             surrogate = match_reward.reward_surrogate(
                 [terms0, terms1], advantages[0], match_terms, advantages[1]

@@ -13,9 +13,12 @@ its loss; each drawn key point weights its own term (``keypoint_log_prob``'s
 
 - The match term is unbiased: draws are i.i.d. given the key points and a draw's
   loss depends on that draw alone.
-- The key-point term is DISK's approximation: a key point's loss also depends on
-  the other key points (they decide which matches are mutual), and that effect is
-  left out; in exchange each point's credit is its own, not a shared scalar.
+- The key-point term is DISK's approximation (``keypoint_credit=own``): a key
+  point's loss also depends on the other key points (they decide which matches are
+  mutual), and that effect is left out; in exchange each point's credit is its own,
+  not a shared scalar. ``keypoint_credit=sample`` weights every point of a
+  key-point sample by the sample's whole match loss instead: plain REINFORCE on
+  ``log P(X)``, unbiased for the gradient of the expected loss.
 - Baselines leave the entry out (the mean of every other key point of the image's
   samples, of every other draw of the key-point sample), so no entry is weighted
   by its own loss.
@@ -57,6 +60,14 @@ def point_losses(
     return out.index_copy(0, matched, losses)
 
 
+def sample_advantages(totals: torch.Tensor, sizes: tuple[int, int]) -> list:
+    """``keypoint_credit=sample``: per image, ``(n_X, N)`` advantages in which every
+    point of sample ``x`` carries ``totals[x]`` (``(n_X,)``, the sample's summed
+    match loss) minus the mean of the other samples' totals."""
+    adv = loo_advantages(totals)  # (n_X,)
+    return [adv[:, None].expand(-1, n).clone() for n in sizes]
+
+
 def loo_advantages(losses: torch.Tensor) -> torch.Tensor:
     """``losses`` minus the mean of all the other entries, same shape."""
     n = losses.numel()
@@ -79,6 +90,7 @@ def advantages(
     penalty: float,
     threshold: float,
     control: np.random.Generator | None = None,
+    credit: str = "own",
 ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     """The advantages of each image's key-point draws ``(n_X, N)`` and of each
     key-point sample's match draws ``(n_M, k)``.
@@ -90,9 +102,11 @@ def advantages(
         penalty, threshold: as :func:`match_losses`.
         control: a generator for the shuffled-loss control, which permutes each
             image's and each sample's advantages; None: the reward itself.
+        credit: ``own`` (each point its match's loss) or ``sample`` (each point
+            its sample's summed loss), ``sampling.keypoint_credit``.
     """
     points: tuple[list, list] = ([], [])
-    match_adv = []
+    match_adv, totals = [], []
     for mnn, m0, m1, draws in samples:
         losses = torch.as_tensor(
             match_losses(pair, m0, m1, penalty, threshold),
@@ -102,7 +116,11 @@ def advantages(
         for side, matched in enumerate((mnn.idx0, mnn.idx1)):
             points[side].append(point_losses(sizes[side], matched, losses))
         match_adv.append(loo_advantages(losses[draws]))
-    kpt_adv = [loo_advantages(torch.stack(p)) for p in points]  # (n_X, N) each
+        totals.append(losses.sum())
+    if credit == "sample":
+        kpt_adv = sample_advantages(torch.stack(totals), sizes)
+    else:
+        kpt_adv = [loo_advantages(torch.stack(p)) for p in points]  # (n_X, N) each
     if control is not None:
         kpt_adv = [shuffled(a, control) for a in kpt_adv]
         match_adv = [shuffled(a, control) for a in match_adv]

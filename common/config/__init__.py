@@ -18,6 +18,7 @@ from common.config.loading import (
 from common.config.schema import (
     BASELINES,
     CANDIDATES,
+    KEYPOINT_CREDITS,
     REWARDS,
     WANDB_MODES,
     Config,
@@ -34,6 +35,7 @@ from common.flags import field_docs
 __all__ = [
     "BASELINES",
     "CANDIDATES",
+    "KEYPOINT_CREDITS",
     "REWARDS",
     "WANDB_MODES",
     "Config",

@@ -20,6 +20,9 @@ CANDIDATES = ("image", "test", "rank")
 #: ``sampling.reward``: what the key-point and match terms are weighted by
 #: (learner.match_reward).
 REWARDS = ("pose", "matches")
+#: ``sampling.keypoint_credit``: which loss weights a drawn key point's term under
+#: ``reward=matches`` (learner.match_reward).
+KEYPOINT_CREDITS = ("own", "sample")
 #: ``wandb.mode``.
 WANDB_MODES = ("online", "offline", "disabled", "auto")
 
@@ -182,6 +185,15 @@ class SamplingConfig:
     inlier. The default is the paper's Table 1 statistic, about 0.5 px at 640 px
     and a focal length near 500; loose ground truth or small images need more
     (DISK counts 2 px)."""
+    keypoint_credit: str = "own"
+    """``reward=matches``: what weights each drawn key point's term. ``own``:
+    the loss of the match the point is in (DISK's approximation: it leaves out how
+    the point changes which other points match). ``sample``: the whole key-point
+    sample's match loss (the sum over its MNN matches), leave-one-out over the
+    ``keypoint_samples`` samples: unbiased for the expected loss's gradient, and
+    noisier. Why both: ``own``'s gradient is shared by every scene and gains
+    little on held-out pairs (README, issue 15, session 22); ``sample`` measures
+    how much of it is the approximation's bias."""
 
 
 @dataclass(frozen=True)

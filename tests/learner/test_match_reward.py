@@ -96,12 +96,13 @@ def _sampson_sq(p0: np.ndarray, p1: np.ndarray, T: np.ndarray) -> np.ndarray:
     return num / (Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2)
 
 
-def _independent_advantages(pair: Pair, replay, width: int):
+def _independent_advantages(pair: Pair, replay, width: int, credit: str = "own"):
     """The advantages recomputed from the draws with loops: Sampson errors from
-    E, point losses by hand, each entry minus the mean of all the others."""
+    E, point losses by hand (``sample``: each sample's summed loss), each entry
+    minus the mean of all the others."""
     Kinv = [np.linalg.inv(pair.K0), np.linalg.inv(pair.K1)]
     point_losses = [[], []]
-    match_adv = []
+    match_adv, totals = [], []
     for x, ((i0, i1), draws) in enumerate(zip(replay.mnn, replay.draws, strict=True)):
         pix = [
             np.stack([idx[x].numpy() % width, idx[x].numpy() // width], 1)
@@ -120,6 +121,12 @@ def _independent_advantages(pair: Pair, replay, width: int):
             point_losses[side].append(row)
         drawn = losses[draws.numpy()]
         match_adv.append(_loo(drawn))
+        totals.append(losses.sum())
+    if credit == "sample":
+        per_sample = _loo(np.array(totals))
+        return [
+            np.repeat(per_sample[:, None], len(p[0]), 1) for p in point_losses
+        ], match_adv
     return [_loo(np.stack(p)) for p in point_losses], match_adv
 
 
@@ -138,6 +145,28 @@ def test_advantages_match_an_independent_recomputation():
     for got, ref in zip(kpt_adv + match_adv, ref_kpts + ref_matches, strict=True):
         assert got.shape == ref.shape
         assert np.allclose(got.numpy(), ref, atol=1e-6)
+
+
+def test_sample_credit_gives_every_point_its_samples_whole_loss():
+    """``keypoint_credit=sample``: the same draws and match advantages as
+    ``own``; each point's advantage is its sample's summed match loss minus the
+    mean of the other samples' sums, recomputed by hand."""
+    cfg = _config()
+    own = _sample(cfg, graph=False)[2]
+    sample_cfg = with_overrides(cfg, sampling=dict(keypoint_credit="sample"))
+    _, pair, s, _ = _sample(sample_cfg, graph=False)
+    for a, b in zip(own.replay.kpt_idx, s.replay.kpt_idx, strict=True):
+        assert torch.equal(a, b)
+    kpt_adv, match_adv = s.replay.advantages
+    ref_kpts, ref_matches = _independent_advantages(pair, s.replay, 128, "sample")
+    for got, ref in zip(match_adv, own.replay.advantages[1], strict=True):
+        assert torch.equal(got, ref)
+    for got, ref in zip(kpt_adv + match_adv, ref_kpts + ref_matches, strict=True):
+        assert got.shape == ref.shape
+        assert np.allclose(got.numpy(), ref, atol=1e-5)
+    # Not the own-match credit in disguise, and a zero-sum baseline over samples.
+    assert not np.allclose(kpt_adv[0].numpy(), own.replay.advantages[0][0].numpy())
+    assert abs(float(kpt_adv[0][:, 0].sum())) < 1e-3 * kpt_adv[0].abs().max()
 
 
 def test_keypoint_gradient_is_each_points_advantage_on_its_own_term():
@@ -218,4 +247,10 @@ def test_unknown_reward_is_refused_with_the_choices():
     bad = with_overrides(Config(), sampling=dict(reward="inliers"))
     message = "sampling.reward: 'inliers' is not one of matches, pose"
     with pytest.raises(ConfigError, match=message):
+        check_config(bad)
+
+
+def test_unknown_keypoint_credit_is_refused_with_the_choices():
+    bad = with_overrides(Config(), sampling=dict(keypoint_credit="mine"))
+    with pytest.raises(ConfigError, match="sampling.keypoint_credit: 'mine'"):
         check_config(bad)
