@@ -125,9 +125,11 @@ class Learner:
             return sample
         nM = self.config.sampling.match_samples
         images = (r.pair.image0, r.pair.image1)
-        terms, descs = zip(
-            *map(self.policy.redraw, images, r.kpt_idx, r.support), strict=True
-        )
+        terms, descs = [], []
+        for image, idx, support in zip(images, r.kpt_idx, r.support, strict=True):
+            term, desc = self.policy.redraw(image, idx, support)  # (S, N), (S, N, D)
+            terms.append(term)
+            descs.append(desc)
         logp_matches, match_terms = [], []
         for x, ((i0, i1), draws) in enumerate(zip(r.mnn, r.draws, strict=True)):
             # The MNN list as drawn, with today's distances: the same formula as
@@ -143,7 +145,7 @@ class Learner:
         if r.advantages is not None:
             kpt_adv, match_adv = r.advantages
             surrogate = match_reward.reward_surrogate(
-                list(terms), kpt_adv, match_terms, match_adv
+                terms, kpt_adv, match_terms, match_adv
             )
         return dataclasses.replace(
             sample,

@@ -113,10 +113,12 @@ def advantages(
             dtype=torch.float32,
             device=draws.device,
         )  # (K,)
-        for side, matched in enumerate((mnn.idx0, mnn.idx1)):
-            points[side].append(point_losses(sizes[side], matched, losses))
+        if credit == "sample":
+            totals.append(losses.sum())
+        else:
+            for side, matched in enumerate((mnn.idx0, mnn.idx1)):
+                points[side].append(point_losses(sizes[side], matched, losses))
         match_adv.append(loo_advantages(losses[draws]))
-        totals.append(losses.sum())
     if credit == "sample":
         kpt_adv = sample_advantages(torch.stack(totals), sizes)
     else:
