@@ -70,7 +70,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "diagnose": (
         "learner.diagnose",
         "gradient SNR; its transfer to held-out pairs; the reward's noise by source; "
-        "training vs test key points; reward pull; a run's shift",
+        "training vs test key points; reward pull; a run's shift; its objective "
+        "on unseen pairs",
         "output",
     ),
     "calibrate": (

@@ -42,6 +42,12 @@ and ``credit_map.png``.
 ``shift``: where each ``--weights`` network (fine-tuned, a control, a random
 change) moved key points against the configured one, on both images of
 ``--pairs`` pairs (:mod:`learner.shift`). Writes ``shift.json`` and ``shift.md``.
+
+``objective``: the ground-truth match objective of each ``--weights`` network
+against the configured one under training's key-point distribution,
+``--estimates`` draws a pair on ``--pairs`` pairs of ``--split``, the same draws
+for every network; ``--scale s`` adds each network's displacement times ``s``
+(:mod:`learner.objective`). Writes ``objective.json`` and ``objective.md``.
 """
 
 from __future__ import annotations
@@ -63,19 +69,20 @@ from common.data import build_dataset
 from common.data.errors import BadInputError
 from common.data.multi import spread_indices
 from common.models.registry import build_backbone
-from learner import credit, reward_noise, transfer
+from learner import credit, objective, reward_noise, transfer
 from learner.keypoint_match import keypoint_match
 from learner.measuring import measuring
 from learner.shift import measure_shift, shift_table
 from learner.snr import collect_grads, snr_from_samples
 
-WHATS = ("snr", "transfer", "reward", "keypoints", "credit", "shift")
+WHATS = ("snr", "transfer", "reward", "keypoints", "credit", "shift", "objective")
 
 
 @dataclass(frozen=True)
 class DiagnoseConfig:
     what: str = "snr"
-    """Which measurement: snr, transfer, reward, keypoints, credit or shift."""
+    """Which measurement: snr, transfer, reward, keypoints, credit, shift or
+    objective."""
     config: str | None = None
     """Training YAML or preset whose run is measured."""
     overrides: tuple[str, ...] = ()
@@ -86,7 +93,7 @@ class DiagnoseConfig:
     """Pairs, spread evenly over the split (transfer: over each split)."""
     estimates: int = 8
     """snr, transfer, credit: independent one-pair REINFORCE estimates per pair;
-    reward: one-step samples per pair."""
+    reward: one-step samples per pair; objective: key-point samples per pair."""
     repeats: int = 4
     """reward: black-box runs of each sampled match set (RANSAC's seeds)."""
     pool: tuple[str, ...] = ()
@@ -101,8 +108,11 @@ class DiagnoseConfig:
     """snr, transfer: modules or parameters below a group, by dotted path
     (``heatmap_head.2.weight``), reported as groups of their own as well."""
     weights: tuple[str, ...] = ()
-    """shift: weights files of the configured backbone to set against the
-    configured network, each NAME=PATH or PATH (named by its file name)."""
+    """shift, objective: weights files of the configured backbone to set against
+    the configured network, each NAME=PATH or PATH (named by its file name)."""
+    scales: tuple[float, ...] = ()
+    """objective: also each network's displacement from the configured one times
+    each of these factors (a line search along what a run moved)."""
     output: str = "diagnose"
     """Output folder."""
 
@@ -272,6 +282,8 @@ def main(cfg: DiagnoseConfig) -> Path:
         return out / "snr.json"
     if cfg.what == "shift":
         return _shift(config, pairs, cfg.weights, out)
+    if cfg.what == "objective":
+        return objective.run(config, pairs, cfg.weights, cfg.scales, cfg.estimates, out)
     if cfg.what == "reward":
         meta = {"preset": cfg.config, "overrides": list(cfg.overrides)}
         return reward_noise.run(
@@ -326,7 +338,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     flags.add_arguments(
         parser,
         DiagnoseConfig,
-        repeat=("overrides", "weights", "groups", "pool"),
+        repeat=("overrides", "weights", "groups", "pool", "scales"),
         custom={
             "what": {"choices": WHATS, "required": True},
             "overrides": {"names": ["--set"], "metavar": "KEY=VALUE"},
@@ -334,6 +346,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             "weights": {"metavar": "[NAME=]PATH"},
             "groups": {"names": ["--group"], "metavar": "DOTTED.PATH"},
             "pool": {"metavar": "DIR"},
+            "scales": {"names": ["--scale"], "metavar": "S"},
         },
     )
 
