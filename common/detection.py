@@ -80,6 +80,14 @@ def strongest_mask(scores: torch.Tensor, keep: torch.Tensor, k: int) -> torch.Te
     return (out & keep.flatten(1)).view_as(keep)
 
 
+def rank_candidates(scores: torch.Tensor, k: int) -> torch.Tensor:
+    """``(B, H, W)`` bool: ``sampling.candidates=rank``'s support, the ``k``
+    strongest NMS maxima of score maps ``(B, H, W)`` (border removed, no
+    threshold). The one definition that training's draws (learner/policy.py) and
+    the measurements against a reference network (learner/shift.py) share."""
+    return strongest_mask(scores, candidate_mask(scores, None), k)
+
+
 def select_keypoints(
     scores: torch.Tensor,
     threshold: float | None,

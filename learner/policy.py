@@ -15,7 +15,7 @@ import torch
 
 from common import sampling
 from common.config import SamplingConfig
-from common.detection import candidate_mask, image_to_tensor, strongest_mask
+from common.detection import candidate_mask, image_to_tensor, rank_candidates
 from common.models.base import FeatureNet
 
 
@@ -80,8 +80,7 @@ class KeypointPolicy:
                 if sc.candidates == "test":
                     support = candidate_mask(det, self.model.test_threshold)
                 else:
-                    maxima = candidate_mask(det, None)
-                    support = strongest_mask(det, maxima, sc.num_candidates)
+                    support = rank_candidates(det, sc.num_candidates)
         log_density = sampling.keypoint_log_density(
             logits, support, sc.freeze_spread, sc.spread
         )

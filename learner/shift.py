@@ -59,8 +59,7 @@ def image_shift(
     for m in (reference, *models.values()):
         m.eval()
     logits0, det0, kpts0 = _outputs(reference, image, max_keypoints)
-    maxima = detection.candidate_mask(det0, None)
-    support = detection.strongest_mask(det0, maxima, sc.num_candidates)  # (1, H, W)
+    support = detection.rank_candidates(det0, sc.num_candidates)  # (1, H, W)
     flat = torch.nonzero(support.flatten())[:, 0]  # (N,)
     texture = local_std(image)  # (H, W)
     tex = texture.reshape(-1)[flat.numpy()]

@@ -14,6 +14,7 @@ from common.detection import (
     detect,
     match_detections,
     nms_mask,
+    rank_candidates,
     select_keypoints,
     strongest_mask,
 )
@@ -181,3 +182,22 @@ def test_strongest_mask_is_the_top_k_of_the_kept_pixels_by_order_alone():
     assert torch.equal(mask[1], keep[1])
     moved = strongest_mask(3.0 * scores - 7.0, keep, 10)
     assert torch.equal(moved, mask)
+
+
+def test_rank_candidates_are_the_strongest_isolated_peaks_inside_the_border():
+    """Hand-placed peaks on a flat map: a peak within the border and one beside a
+    higher neighbour (inside the NMS radius) are never candidates; of the rest
+    the k highest are, whatever the threshold of the test procedure."""
+    scores = torch.full((1, 40, 40), 0.01)
+    peaks = {(10, 10): 0.9, (30, 10): 0.7, (10, 30): 0.5, (30, 30): 0.3}
+    for (x, y), v in peaks.items():
+        scores[0, y, x] = v
+    scores[0, 2, 20] = 1.0  # inside the 4-pixel border
+    scores[0, 12, 12] = 0.8  # suppressed by (10, 10)
+    mask = rank_candidates(scores, 3)
+    assert sorted(map(tuple, torch.nonzero(mask[0]).flip(1).tolist())) == [
+        (10, 10),
+        (10, 30),
+        (30, 10),
+    ]
+    assert int(rank_candidates(scores, 4).sum()) == 4
