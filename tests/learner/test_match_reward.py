@@ -16,6 +16,7 @@ from common.models.registry import build_backbone
 from common.types import Pair
 from learner import match_reward
 from learner.learner import Learner
+from tests.helpers.epipolar import sampson_sq
 from tests.helpers.scenes import result
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -84,18 +85,6 @@ def _sample(cfg: Config, graph: bool, leaves: bool = False):
     return learner, pair, samples[0], tasks
 
 
-def _sampson_sq(p0: np.ndarray, p1: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """Squared Sampson errors of normalised points ``(K, 2)``, from ``E = [t]x R``."""
-    R, t = T[:3, :3], T[:3, 3] / np.linalg.norm(T[:3, 3])
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    E = tx @ R
-    h0 = np.c_[p0, np.ones(len(p0))]
-    h1 = np.c_[p1, np.ones(len(p1))]
-    Ex0, Etx1 = h0 @ E.T, h1 @ E
-    num = np.einsum("ij,ij->i", h1, Ex0) ** 2
-    return num / (Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2)
-
-
 def _independent_advantages(pair: Pair, replay, width: int, credit: str = "own"):
     """The advantages recomputed from the draws with loops: Sampson errors from
     E, point losses by hand (``sample``: each sample's summed loss), each entry
@@ -112,7 +101,7 @@ def _independent_advantages(pair: Pair, replay, width: int, credit: str = "own")
             (np.c_[p, np.ones(len(p))] @ k.T)[:, :2]
             for p, k in zip(pix, Kinv, strict=True)
         ]
-        sq = _sampson_sq(norm[0][i0.numpy()], norm[1][i1.numpy()], pair.T_0to1)
+        sq = sampson_sq(norm[0][i0.numpy()], norm[1][i1.numpy()], pair.T_0to1)
         losses = np.where(sq < 1e-6, -1.0, PENALTY)
         for side, matched in enumerate((i0.numpy(), i1.numpy())):
             row = np.zeros(len(pix[side]))

@@ -18,6 +18,7 @@ from learner.diagnose import DiagnoseConfig, main
 from learner.objective import MEASURES, pair_scores, scaled
 from learner.policy import KeypointPolicy
 from tests.conftest import SHARED
+from tests.helpers.epipolar import sampson_sq
 
 FOUNTAIN = SHARED / "data" / "train" / "strecha" / "fountain_p11"
 SETTINGS = (
@@ -32,17 +33,6 @@ SETTINGS = (
     "sampling.spread=1.5",
     "sampling.match_threshold=0.004",
 )
-
-
-def _sampson_sq(x0: np.ndarray, x1: np.ndarray, R: np.ndarray, t: np.ndarray):
-    t = t / np.linalg.norm(t)
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    E = tx @ R
-    h0 = np.c_[x0, np.ones(len(x0))]
-    h1 = np.c_[x1, np.ones(len(x1))]
-    Ex0, Etx1 = h0 @ E.T, h1 @ E
-    num = np.einsum("ij,ij->i", h1, Ex0) ** 2
-    return num / (Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2)
 
 
 def test_scores_match_a_second_computation():
@@ -70,7 +60,7 @@ def test_scores_match_a_second_computation():
         def norm(m, K):
             return (m - K[:2, 2]) / np.diag(K)[:2]
 
-        err = _sampson_sq(norm(m0, pair.K0), norm(m1, pair.K1), pair.R, pair.t)
+        err = sampson_sq(norm(m0, pair.K0), norm(m1, pair.K1), pair.T_0to1)
         true = int((err < 0.004**2).sum())
         paper = int((err < 1e-6).sum())
         false = len(i0) - true
