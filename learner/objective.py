@@ -18,13 +18,15 @@ Why these draws and not the test procedure's: the test's top-k is a step
 function of the weights and its pose AUC is RANSAC's noise plus the network's; a
 run's gradient follows this expectation, so this is where a small update shows
 first, and where the first order of a run's step can be checked against what it
-bought. Every network's generator is seeded per pair the same way (common random
-numbers), so the networks' differences are not the draws' noise.
+bought. Every network's generator is seeded per pair the same way (``train.seed``
+plus the pair's index: common random numbers), so the networks' differences are
+not the draws' noise.
 
 ``scales``: each network's displacement from the reference times ``s``,
 ``reference + s (w - reference)`` per tensor, a line search along what the run
 moved: to first order the loss changes by ``s`` times the ``s = 1`` change;
-where it stops growing the first order has run out.
+where it stops growing the first order has run out (``s = 1`` is the network
+itself and is not repeated).
 """
 
 from __future__ import annotations
