@@ -53,7 +53,6 @@ for every network; ``--scale s`` adds each network's displacement times ``s``
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -71,7 +70,7 @@ from common.data.multi import spread_indices
 from common.models.registry import build_backbone
 from learner import credit, objective, reward_noise, transfer
 from learner.keypoint_match import keypoint_match
-from learner.measuring import measuring
+from learner.measuring import measuring, weights_networks
 from learner.shift import measure_shift, shift_table
 from learner.snr import collect_grads, snr_from_samples
 
@@ -309,12 +308,7 @@ def _shift(config: Config, pairs: list, weights: tuple[str, ...], out: Path) -> 
     if not weights:
         raise ValueError("--what shift needs --weights PATH (once per network)")
     reference, _ = build_backbone(config.model)
-    models = {}
-    for spec in weights:
-        name, _, path = spec.rpartition("=")
-        name = name or Path(path).stem
-        model_cfg = dataclasses.replace(config.model, weights=path)
-        models[name], _ = build_backbone(model_cfg)
+    models = weights_networks(config, weights)
     images = [im for p in pairs for im in (p.image0, p.image1)]
 
     def progress(n: int) -> None:

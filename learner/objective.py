@@ -31,7 +31,6 @@ itself and is not repeated).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 from collections.abc import Callable
@@ -43,11 +42,12 @@ import torch
 from common import sampling
 from common.bootstrap import paired_bootstrap
 from common.config import Config, SamplingConfig
-from common.metrics import GT_INLIER_THRESHOLD_SQ
+from common.metrics import pair_gt_inlier_mask
 from common.models.base import FeatureNet
 from common.models.registry import build_backbone
 from common.types import Pair
 from learner.match_reward import match_losses
+from learner.measuring import scene_indices, weights_networks
 from learner.policy import KeypointPolicy
 
 MEASURES = ("mnn", "true", "true_paper", "loss")
@@ -68,8 +68,8 @@ def pair_scores(
         losses = match_losses(
             pair, m0, m1, sc.false_match_penalty, sc.match_threshold
         )  # (K,)
-        paper = match_losses(pair, m0, m1, 0.0, float(np.sqrt(GT_INLIER_THRESHOLD_SQ)))
-        rows.append([len(mnn), (losses < 0).sum(), (paper < 0).sum(), losses.sum()])
+        paper = pair_gt_inlier_mask(pair, m0, m1)  # the paper's 0.001
+        rows.append([len(mnn), (losses < 0).sum(), paper.sum(), losses.sum()])
     return np.asarray(rows, np.float64).reshape(estimates, len(MEASURES))
 
 
@@ -108,14 +108,17 @@ def measure(
     return {name: np.stack(rows) for name, rows in out.items()}
 
 
+def scene_groups(scenes: list[str]) -> dict[str, np.ndarray]:
+    """The pairs' indices: ``all`` of them, then each scene's, in order."""
+    return {"all": np.arange(len(scenes)), **scene_indices(scenes)}
+
+
 def summarise(scores: dict[str, np.ndarray], scenes: list[str]) -> dict:
     """Per network and measure, all pairs and per scene: the reference's and the
     network's means over pairs and draws and their difference with a paired
     bootstrap interval over pairs (each pair's draws averaged first)."""
     ref = scores["reference"].mean(1)  # (P, 4)
-    groups = {"all": np.arange(len(scenes))}
-    for s in dict.fromkeys(scenes):
-        groups[s] = np.flatnonzero(np.asarray(scenes) == s)
+    groups = scene_groups(scenes)
     result: dict = {}
     for name, arr in scores.items():
         if name == "reference":
@@ -155,12 +158,9 @@ def networks(
     displacement scaled by each of ``scales`` (named ``NAMExS``)."""
     reference, _ = build_backbone(config.model)
     models = {}
-    for spec in weights:
-        name, _, path = spec.rpartition("=")
-        name = name or Path(path).stem
-        if name in models or name == "reference":
-            raise ValueError(f"--weights {spec!r}: the name {name!r} is taken")
-        model, _ = build_backbone(dataclasses.replace(config.model, weights=path))
+    for name, model in weights_networks(config, weights).items():
+        if name == "reference":  # the configured network's key in the scores
+            raise ValueError(f"--weights: the name {name!r} is taken")
         models[name] = model
         for s in scales:
             if s == 1.0:
@@ -193,7 +193,7 @@ def run(
     )
     scenes = [p.scene for p in pairs]
     summary = summarise(scores, scenes)
-    counts = {"all": len(pairs), **{s: scenes.count(s) for s in dict.fromkeys(scenes)}}
+    counts = {group: len(idx) for group, idx in scene_groups(scenes).items()}
     text = table(summary, counts)
     result = {
         "summary": summary,

@@ -34,7 +34,7 @@ import numpy as np
 from common.bootstrap import percentile_interval
 from common.config import Config
 from common.types import RolloutTask
-from learner.measuring import measuring
+from learner.measuring import measuring, scene_indices
 
 COMPONENTS = ("keypoints", "matches", "ransac")
 
@@ -161,8 +161,7 @@ def measure(
 def scene_rows(comp: dict[str, np.ndarray], scenes: list[str], M: int) -> dict:
     """:func:`pooled` over each scene's pairs (scenes of one pair left out)."""
     out = {}
-    for s in dict.fromkeys(scenes):
-        idx = [i for i, name in enumerate(scenes) if name == s]
+    for s, idx in scene_indices(scenes).items():
         if len(idx) > 1:
             sub = {k: v[idx] for k, v in comp.items()}
             out[s] = {"pairs": len(idx), **pooled(sub, M)}

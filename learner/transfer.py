@@ -38,7 +38,7 @@ import numpy as np
 
 from common.bootstrap import percentile_interval
 from common.config import Config
-from learner.measuring import measuring
+from learner.measuring import measuring, scene_indices
 from learner.snr import collect_grads
 
 
@@ -140,12 +140,10 @@ def by_scene(
     held-out ones' do; with ``scenes_b``, also of all training pairs against each
     held-out scene's (``held out NAME``): which held-out scenes they help."""
     out = {}
-    for name in dict.fromkeys(scenes_a):
-        rows = [i for i, s in enumerate(scenes_a) if s == name]
+    for name, rows in scene_indices(scenes_a).items():
         if len(rows) >= 2:
             out[f"train {name}"] = transfer(means_a[rows], means_b, **kw)
-    for name in dict.fromkeys(scenes_b):
-        rows = [i for i, s in enumerate(scenes_b) if s == name]
+    for name, rows in scene_indices(scenes_b).items():
         if len(rows) >= 2:
             out[f"held out {name}"] = transfer(means_a, means_b[rows], **kw)
     return out
