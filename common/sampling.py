@@ -119,6 +119,11 @@ def keypoint_log_prob(
     Returns:
         ``(..., S)``, or ``(..., S, N)`` with ``per_point``.
     """
+    if not replacement:
+        # The left-out mass is a logsumexp per sample over every pixel; over the
+        # support alone (the -inf pixels add nothing) it costs (S, |support|), not
+        # (S, H * W): 100x less for candidates=rank's 3000 of 300k pixels.
+        log_density, idx = _on_support(log_density, idx)
     expanded = log_density.unsqueeze(-2).expand(*idx.shape[:-1], log_density.shape[-1])
     drawn = expanded.gather(-1, idx)  # (..., S, N)
     if replacement:
@@ -169,11 +174,43 @@ def sample_keypoints(
         )  # (B, S * N)
         return idx.view(B, num_samples, num_keypoints)
     N = min(num_keypoints, int(torch.isfinite(ld).sum(-1).min()))
-    u = torch.rand(B, num_samples, P, generator=generator, device=ld.device)
+    # A -inf pixel never wins the top-k: Gumbel keys over the support's columns
+    # alone draw the same distribution at a fraction of the cost. (With the whole
+    # image as support the random stream is the one a full-width draw uses.)
+    cols = _support_columns(ld)
+    if cols is not None:
+        ld = ld[:, cols]  # (B, n)
+    u = torch.rand(B, num_samples, ld.shape[1], generator=generator, device=ld.device)
     # -log(-log u) is a standard Gumbel; the clamp keeps u = 0 finite.
     gumbel = -torch.log(-torch.log(u.clamp(min=1e-20)))
-    keys = ld.unsqueeze(1) + gumbel  # (B, S, P)
-    return keys.topk(N, dim=-1, sorted=True).indices  # (B, S, N)
+    keys = ld.unsqueeze(1) + gumbel  # (B, S, n)
+    idx = keys.topk(N, dim=-1, sorted=True).indices  # (B, S, N)
+    return idx if cols is None else cols[idx]
+
+
+def _support_columns(log_density: torch.Tensor) -> torch.Tensor | None:
+    """Flat pixels ``(n,)`` finite in some row of ``log_density`` ``(..., P)``;
+    None when that is every pixel."""
+    finite = torch.isfinite(log_density.detach()).reshape(-1, log_density.shape[-1])
+    cols = torch.nonzero(finite.any(0))[:, 0]
+    return None if cols.numel() == log_density.shape[-1] else cols
+
+
+def _on_support(
+    log_density: torch.Tensor, idx: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``log_density`` ``(..., P)`` restricted to its support's columns
+    ``(..., n)``, and the draws ``idx`` re-indexed into them (a draw off the
+    support, probability 0, keeps a -inf column)."""
+    cols = _support_columns(log_density)
+    if cols is None:
+        return log_density, idx
+    P = log_density.shape[-1]
+    position = torch.full((P,), cols.numel(), dtype=torch.long, device=idx.device)
+    position[cols] = torch.arange(cols.numel(), device=idx.device)
+    off = log_density.new_full((*log_density.shape[:-1], 1), float("-inf"))
+    # The extra column stands for every pixel off the support, at -inf.
+    return torch.cat([log_density[..., cols], off], -1), position[idx]
 
 
 def num_distinct(idx: torch.Tensor) -> torch.Tensor:

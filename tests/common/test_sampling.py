@@ -388,3 +388,35 @@ def test_per_point_terms_sum_to_the_log_probability():
         total = sampling.keypoint_log_prob(log_density, idx, replacement)
         assert terms.shape == (2, 3, 20)
         assert torch.allclose(terms.sum(-1), total, atol=1e-5)
+
+
+def test_plackett_luce_on_a_sparse_support_equals_the_full_width_formula():
+    """A 3000-of-300k-pixel support (``candidates=rank``): draws stay on it and are
+    distinct, and their terms and gradient equal the whole-image formula in float64,
+    ``log P(x_j) - log(sum of P over the pixels not yet drawn)``, written out."""
+    torch.manual_seed(0)
+    H, W, n = 60, 500, 3000
+    logits = torch.randn(1, H, W, dtype=torch.float64, requires_grad=True)
+    support = torch.zeros(1, H * W, dtype=torch.bool)
+    support[0, torch.randperm(H * W)[:n]] = True
+    support = support.view(1, H, W)
+    ld = sampling.keypoint_log_density(logits, support)
+    g = torch.Generator().manual_seed(1)
+    idx = sampling.sample_keypoints(ld, 3, 200, g, replacement=False)  # (1, 3, 200)
+    assert support.flatten()[idx.flatten()].all()
+    assert all(len(set(row.tolist())) == 200 for row in idx[0])
+    terms = sampling.keypoint_log_prob(ld, idx, replacement=False, per_point=True)
+    (grad,) = torch.autograd.grad(terms.sum(), logits)
+
+    x = logits.detach().clone().requires_grad_(True)
+    p = sampling.keypoint_log_density(x, support)[0].exp()  # (H * W,)
+    expected = []
+    for row in idx[0].tolist():
+        left = p.clone()
+        for j in row:
+            expected.append(torch.log(p[j]) - torch.log(left.sum()))
+            left = torch.cat([left[:j], left.new_zeros(1), left[j + 1 :]])
+    expected = torch.stack(expected).view(1, 3, 200)
+    (expected_grad,) = torch.autograd.grad(expected.sum(), x)
+    torch.testing.assert_close(terms, expected)
+    torch.testing.assert_close(grad, expected_grad)
