@@ -100,6 +100,17 @@ def config_problems(config: Config) -> list[str]:
         out.append(
             f"sampling.false_match_penalty: at least 0, got {s.false_match_penalty}"
         )
+    if s.monitor_samples is not None:
+        if s.reward != "matches" or t.train_ngransac:
+            out.append(
+                "sampling.monitor_samples: only with sampling.reward=matches and "
+                "train.train_ngransac=false (every other run's loss trains)"
+            )
+        if not 1 <= s.monitor_samples <= s.keypoint_samples:
+            out.append(
+                "sampling.monitor_samples: in [1, sampling.keypoint_samples="
+                f"{s.keypoint_samples}] or null, got {s.monitor_samples}"
+            )
     if not 0 < s.match_fraction <= 1:
         out.append(f"sampling.match_fraction: in (0, 1], got {s.match_fraction}")
     if d.source != "synthetic" and d.path is None:

@@ -323,8 +323,13 @@ def _shift(config: Config, pairs: list, weights: tuple[str, ...], out: Path) -> 
 
 
 def _in_process(config: Config) -> Config:
-    # A measurement, not a run: the black box in this process, on the CPU.
-    return with_overrides(config, train=dict(workers=0, device="cpu"))
+    # A measurement, not a run: the black box in this process, on the CPU, and
+    # every sample's runs (the pose-reward measurements read them all).
+    return with_overrides(
+        config,
+        train=dict(workers=0, device="cpu"),
+        sampling=dict(monitor_samples=None),
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

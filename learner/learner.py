@@ -161,6 +161,7 @@ class Learner:
     ) -> tuple[PairSample, list[RolloutTask]]:
         sc = self.config.sampling
         nX, nM = sc.keypoint_samples, sc.match_samples
+        monitored = sc.monitor_samples or nX
         version = self.policy_version
         idx0, kpts0, desc0, terms0, sup0 = self.policy.draw(pair.image0, nX)
         idx1, kpts1, desc1, terms1, sup1 = self.policy.draw(pair.image1, nX)
@@ -197,6 +198,8 @@ class Learner:
             for m in range(nM):
                 lw = weights[m] if weights is not None else None
                 log_weights.append(lw)
+                if x >= monitored:
+                    continue
                 sel, key = draws_np[m], (pair_id, x * nM + m)
                 seed = self._task_seed(seed_step, *key)
                 task = make_task(pair, key, m0[sel], m1[sel], lw, seed, version)
@@ -285,6 +288,11 @@ class Learner:
             raise ValueError("results repeat a (pair_id, run_id): ids must be unique")
         total = torch.zeros((), device=self.device)
         for s in map(self.rebuild, samples):
+            if s.reward_surrogate is not None and self.opt_ngransac is None:
+                # The pose losses would weigh detached terms: no gradient, and
+                # sampling.monitor_samples may have run only some of them.
+                total = total + s.reward_surrogate
+                continue
             runs = [by_key[(s.pair_id, i)] for i in range(nX * nM)]
             losses = torch.tensor(
                 [r.loss for r in runs], dtype=torch.float32, device=self.device

@@ -194,6 +194,12 @@ class SamplingConfig:
     noisier. Why both: ``own``'s gradient is shared by every scene and gains
     little on held-out pairs (README, issue 15, session 22); ``sample`` measures
     how much of it is the approximation's bias."""
+    monitor_samples: int | None = None
+    """``reward=matches`` with NG-RANSAC not training: the black box's runs then
+    feed the pose metrics alone (``train/err_*``, ``rollout/*``), no gradient, so
+    only the first this many key-point samples of each pair run it (each with its
+    ``match_samples``). None: every sample. Why: at 32 key-point samples the
+    runs took half of a CPU step (3.4 of 6.8 s, PoseLib) for a dashboard curve."""
 
 
 @dataclass(frozen=True)

@@ -243,3 +243,45 @@ def test_unknown_keypoint_credit_is_refused_with_the_choices():
     bad = with_overrides(Config(), sampling=dict(keypoint_credit="mine"))
     with pytest.raises(ConfigError, match="sampling.keypoint_credit: 'mine'"):
         check_config(bad)
+
+
+def test_monitor_samples_runs_the_first_samples_and_keeps_the_gradient():
+    """``monitor_samples=1`` of 3: only key-point sample 0's match samples go to
+    the black box (run ids 0 and 1), and the feature gradient from those runs is
+    the one the full set of runs gives, from the same draws."""
+    full, monitored = _config(), _config()
+    monitored = with_overrides(monitored, sampling=dict(monitor_samples=1))
+    grads = []
+    for cfg in (full, monitored):
+        learner, _, s, tasks = _sample(cfg, graph=True)
+        grads.append((learner, s, tasks))
+    (_, s_full, t_full), (_, s_mon, t_mon) = grads
+    assert [t.run_id for t in t_full] == list(range(6))
+    assert [t.run_id for t in t_mon] == [0, 1]
+    for a, b in zip(t_full[:2], t_mon, strict=True):
+        np.testing.assert_array_equal(a.kpts0, b.kpts0)
+        np.testing.assert_array_equal(a.kpts1, b.kpts1)
+    out = []
+    for learner, s, tasks in grads:
+        results = [
+            dataclasses.replace(result(1.0, 2.0), pair_id=t.pair_id, run_id=t.run_id)
+            for t in tasks
+        ]
+        learner.backward([s], results)
+        out.append(_grads(learner.model))
+    assert out[0].abs().sum() > 0
+    assert torch.equal(out[0], out[1])
+
+
+@pytest.mark.parametrize(
+    ("sampling", "message"),
+    [
+        (dict(monitor_samples=1), "only with sampling.reward=matches"),
+        (dict(reward="matches", monitor_samples=4), r"in \[1, sampling.keypoint"),
+        (dict(reward="matches", monitor_samples=0), r"in \[1, sampling.keypoint"),
+    ],
+)
+def test_monitor_samples_out_of_place_is_refused(sampling, message):
+    bad = with_overrides(Config(), sampling=sampling)
+    with pytest.raises(ConfigError, match=f"sampling.monitor_samples: {message}"):
+        check_config(bad)
