@@ -100,6 +100,11 @@ def config_problems(config: Config) -> list[str]:
         out.append(
             f"sampling.false_match_penalty: at least 0, got {s.false_match_penalty}"
         )
+    if s.keypoint_credit == "marginal" and not s.replacement:
+        out.append(
+            "sampling.keypoint_credit: marginal needs sampling.replacement=true "
+            "(without replacement a draw's absence changes the others' odds)"
+        )
     if s.monitor_samples is not None:
         if s.reward != "matches" or t.train_ngransac:
             out.append(

@@ -186,7 +186,12 @@ class Learner:
             m0 = kpts0[x][mnn.idx0].detach().cpu().numpy()  # (K, 2)
             m1 = kpts1[x][mnn.idx1].detach().cpu().numpy()
             if sc.reward == "matches":
-                gt_lists.append((mnn, m0, m1, draws))
+                drawn = (
+                    [(desc0[x], desc1[x]), (kpts0[x], kpts1[x])]
+                    if sc.keypoint_credit == "marginal"
+                    else []
+                )
+                gt_lists.append((mnn, m0, m1, draws, *drawn))
                 match_terms.append(draw_terms)
             ratio = None if mnn.ratio is None else mnn.ratio.cpu().numpy()
             draws_np = draws.cpu().numpy()

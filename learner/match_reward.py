@@ -19,9 +19,17 @@ its loss; each drawn key point weights its own term (``keypoint_log_prob``'s
   not a shared scalar. ``keypoint_credit=sample`` weights every point of a
   key-point sample by the sample's whole match loss instead: plain REINFORCE on
   ``log P(X)``, unbiased for the gradient of the expected loss.
+- ``keypoint_credit=marginal`` weights each draw by what it changes: the sample's
+  loss minus the loss of the same sample without that draw, ``L(X) - L(X - x_j)``
+  (:func:`marginal_losses`: its own match's loss, less the loss of the matches
+  that would become mutual without it). With i.i.d. draws
+  (``sampling.replacement=true``) ``L(X - x_j)`` does not depend on ``x_j``, so its
+  term has expectation 0 and the estimate stays unbiased, with each point's own
+  credit instead of the sample's scalar.
 - Baselines leave the entry out (the mean of every other key point of the image's
   samples, of every other draw of the key-point sample), so no entry is weighted
-  by its own loss.
+  by its own loss. ``marginal``'s baseline leaves the whole sample out (the mean
+  over the image's other samples), the only one independent of the draw.
 """
 
 from __future__ import annotations
@@ -58,6 +66,65 @@ def point_losses(
     a point in no match."""
     out = torch.zeros(num_points, dtype=losses.dtype, device=losses.device)
     return out.index_copy(0, matched, losses)
+
+
+def marginal_losses(
+    pair: Pair,
+    desc: tuple[torch.Tensor, torch.Tensor],
+    kpts: tuple[torch.Tensor, torch.Tensor],
+    mnn: Matches,
+    losses: torch.Tensor,
+    penalty: float,
+    threshold: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per image, ``(N,)`` and ``(M,)``: ``L(X) - L(X - x_j)`` for each draw of one
+    key-point sample, ``L`` the summed loss ``losses`` ``(K,)`` of its MNN list
+    ``mnn`` (from :func:`common.sampling.mutual_nearest_neighbours` on ``desc``).
+
+    Without point i of image 0, no other point's nearest neighbour in image 1
+    changes, and an image-1 point m whose nearest was i turns to its second
+    nearest k: (k, m) becomes mutual when k's nearest is m (k was unmatched, its
+    nearest did not have it). So ``L(X) - L(X - i)`` is i's own match's loss
+    (0 if none) minus the loss of those new matches; the same for image 1. A copy
+    of a drawn pixel is its own second nearest and gives its match back: 0.
+    """
+    d0, d1 = desc[0].detach(), desc[1].detach()
+    with torch.no_grad():
+        sim = d0 @ d1.transpose(-1, -2)  # (N, M)
+        out = []
+        for side, s in enumerate((sim, sim.transpose(0, 1))):
+            # s: (points of the removed side's image, points of the other)
+            n_removed, n_other = s.shape
+            own = point_losses(n_removed, (mnn.idx0, mnn.idx1)[side], losses)
+            if n_removed < 2:
+                out.append(own)
+                continue
+            # First index among ties, as mutual_nearest_neighbours resolves them.
+            nearest = s.argmax(0)  # (n_other,)
+            second = s.scatter(0, nearest[None], -torch.inf).argmax(0)
+            back = s.argmax(1)  # (n_removed,)
+            new = back[second] == torch.arange(n_other, device=s.device)
+            k, m = second[new], torch.nonzero(new)[:, 0]
+            pts = (kpts[side][k], kpts[1 - side][m])
+            if side == 1:
+                pts = pts[::-1]
+            gained = torch.as_tensor(
+                match_losses(pair, *(p.cpu().numpy() for p in pts), penalty, threshold),
+                dtype=losses.dtype,
+                device=losses.device,
+            )
+            lost = torch.zeros_like(own).index_add(0, nearest[m], gained)
+            out.append(own - lost)
+    return out[0], out[1]
+
+
+def sample_loo(values: torch.Tensor) -> torch.Tensor:
+    """``values`` ``(n_X, N)`` minus the mean over the other samples' entries."""
+    n = values.shape[0]
+    if n < 2:
+        return torch.zeros_like(values)
+    means = values.mean(-1)  # (n_X,)
+    return values - ((means.sum() - means) / (n - 1))[:, None]
 
 
 def sample_advantages(totals: torch.Tensor, sizes: tuple[int, int]) -> list:
@@ -97,17 +164,19 @@ def advantages(
 
     Args:
         samples: per key-point sample, its MNN list, the matches' pixels ``m0``,
-            ``m1`` ``(K, 2)`` and the draws ``(n_M, k)`` into the list.
+            ``m1`` ``(K, 2)``, the draws ``(n_M, k)`` into the list and (for
+            ``marginal``) the sample's descriptors and key points, per image.
         sizes: the key points drawn per sample in image 0 and image 1.
         penalty, threshold: as :func:`match_losses`.
         control: a generator for the shuffled-loss control, which permutes each
             image's and each sample's advantages; None: the reward itself.
-        credit: ``own`` (each point its match's loss) or ``sample`` (each point
-            its sample's summed loss), ``sampling.keypoint_credit``.
+        credit: ``own`` (each point its match's loss), ``sample`` (each point
+            its sample's summed loss) or ``marginal`` (what the point changes),
+            ``sampling.keypoint_credit``.
     """
     points: tuple[list, list] = ([], [])
     match_adv, totals = [], []
-    for mnn, m0, m1, draws in samples:
+    for mnn, m0, m1, draws, *drawn in samples:
         losses = torch.as_tensor(
             match_losses(pair, m0, m1, penalty, threshold),
             dtype=torch.float32,
@@ -115,12 +184,21 @@ def advantages(
         )  # (K,)
         if credit == "sample":
             totals.append(losses.sum())
+        elif credit == "marginal":
+            desc, kpts = drawn
+            marginal = marginal_losses(
+                pair, desc, kpts, mnn, losses, penalty, threshold
+            )
+            for side in (0, 1):
+                points[side].append(marginal[side])
         else:
             for side, matched in enumerate((mnn.idx0, mnn.idx1)):
                 points[side].append(point_losses(sizes[side], matched, losses))
         match_adv.append(loo_advantages(losses[draws]))
     if credit == "sample":
         kpt_adv = sample_advantages(torch.stack(totals), sizes)
+    elif credit == "marginal":
+        kpt_adv = [sample_loo(torch.stack(p)) for p in points]  # (n_X, N) each
     else:
         kpt_adv = [loo_advantages(torch.stack(p)) for p in points]  # (n_X, N) each
     if control is not None:

@@ -22,7 +22,7 @@ CANDIDATES = ("image", "test", "rank")
 REWARDS = ("pose", "matches")
 #: ``sampling.keypoint_credit``: which loss weights a drawn key point's term under
 #: ``reward=matches`` (learner.match_reward).
-KEYPOINT_CREDITS = ("own", "sample")
+KEYPOINT_CREDITS = ("own", "sample", "marginal")
 #: ``wandb.mode``.
 WANDB_MODES = ("online", "offline", "disabled", "auto")
 
@@ -191,9 +191,15 @@ class SamplingConfig:
     the point changes which other points match). ``sample``: the whole key-point
     sample's match loss (the sum over its MNN matches), leave-one-out over the
     ``keypoint_samples`` samples: unbiased for the expected loss's gradient, and
-    noisier. Why both: ``own``'s gradient is shared by every scene and gains
+    noisier. ``marginal``: what the point changes, the sample's loss minus the
+    loss of the sample without it (its own match's loss less that of the
+    matches that would form without it), baseline over the other samples:
+    unbiased with ``replacement=true`` (i.i.d. draws), with per-point credit.
+    Why all three: ``own``'s gradient is shared by every scene and gains
     little on held-out pairs (README, issue 15, session 22); ``sample`` measures
-    how much of it is the approximation's bias."""
+    how much of it is the approximation's bias; its noise cancelled its gain in a
+    CPU run (session 24), and ``marginal`` keeps it unbiased without the noise
+    of 2000 points sharing one scalar."""
     monitor_samples: int | None = None
     """``reward=matches`` with NG-RANSAC not training: the black box's runs then
     feed the pose metrics alone (``train/err_*``, ``rollout/*``), no gradient, so

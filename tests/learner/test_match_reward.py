@@ -4,14 +4,18 @@ hand-worked numbers and an independent recomputation of the learner's draws."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
+import math
 
 import numpy as np
 import pytest
 import torch
 
+from common import sampling
 from common.config import Config, ConfigError, with_overrides
 from common.config_check import check_config
 from common.data import build_dataset
+from common.metrics import GT_INLIER_THRESHOLD_SQ
 from common.models.registry import build_backbone
 from common.types import Pair
 from learner import match_reward
@@ -284,4 +288,161 @@ def test_monitor_samples_runs_the_first_samples_and_keeps_the_gradient():
 def test_monitor_samples_out_of_place_is_refused(sampling, message):
     bad = with_overrides(Config(), sampling=sampling)
     with pytest.raises(ConfigError, match=f"sampling.monitor_samples: {message}"):
+        check_config(bad)
+
+
+def _summed_loss(pair, d0, d1, k0, k1) -> float:
+    """L(X): the summed match loss of MNN on these draws, from scratch."""
+    if len(d0) == 0 or len(d1) == 0:
+        return 0.0
+    mnn = sampling.mutual_nearest_neighbours(d0, d1, ratio=False)
+    m0, m1 = k0[mnn.idx0].numpy(), k1[mnn.idx1].numpy()
+    return float(match_reward.match_losses(pair, m0, m1, PENALTY).sum())
+
+
+def _marginals(pair, d0, d1, k0, k1):
+    mnn = sampling.mutual_nearest_neighbours(d0, d1, ratio=False)
+    losses = torch.as_tensor(
+        match_reward.match_losses(
+            pair, k0[mnn.idx0].numpy(), k1[mnn.idx1].numpy(), PENALTY
+        ),
+        dtype=d0.dtype,
+    )
+    threshold = math.sqrt(GT_INLIER_THRESHOLD_SQ)
+    return match_reward.marginal_losses(
+        pair, (d0, d1), (k0, k1), mnn, losses, PENALTY, threshold
+    )
+
+
+def test_marginal_losses_equal_the_loss_recomputed_without_each_point():
+    """On random draws with copies of pixels, each point's marginal equals
+    L(X) - L(X without it), MNN and losses recomputed from scratch."""
+    pair = _pair()
+    g = torch.Generator().manual_seed(5)
+    checked = 0
+    for _ in range(20):
+        n0, n1 = 14, 11
+        base0 = torch.nn.functional.normalize(torch.randn(8, 3, generator=g), dim=1)
+        base1 = torch.nn.functional.normalize(
+            base0[torch.randint(0, 8, (6,), generator=g)]
+            + 0.3 * torch.randn(6, 3, generator=g),
+            dim=1,
+        )
+        # Image 1's points on image 0's rows or 3 px off them (false).
+        pix0 = torch.rand(8, 2, generator=g) * torch.tensor([60.0, 40.0]) + 10
+        pix1 = pix0[:6] + torch.tensor([20.0, 0.0])
+        pix1[::2, 1] += 3.0
+        i0 = torch.randint(0, 8, (n0,), generator=g)  # copies of pixels
+        i1 = torch.randint(0, 6, (n1,), generator=g)
+        d0, d1, k0, k1 = base0[i0], base1[i1], pix0[i0], pix1[i1]
+        marg = _marginals(pair, d0, d1, k0, k1)
+        full = _summed_loss(pair, d0, d1, k0, k1)
+        for side, n in enumerate((n0, n1)):
+            for j in range(n):
+                keep = torch.arange(n) != j
+                parts = [d0, d1, k0, k1]
+                parts[side], parts[side + 2] = parts[side][keep], parts[side + 2][keep]
+                without = _summed_loss(pair, *parts)
+                assert marg[side][j].item() == pytest.approx(full - without)
+                checked += marg[side][j].item() != 0
+    assert checked > 20  # most points change something
+
+
+def test_marginal_credit_is_unbiased_and_own_credit_is_not():
+    """Two images of 3 candidate pixels, 2 i.i.d. draws each: over all 81 draw
+    sets, the expectation of sum_j grad log p(x_j) * marginal_j is the exact
+    gradient of the expected loss; the own match's loss in its place is not."""
+    pair = _pair()
+    pix0 = torch.tensor([[10.0, 5.0], [30.0, 20.0], [50.0, 40.0]])
+    pix1 = torch.tensor([[30.0, 5.0], [50.0, 20.0], [70.0, 41.0]])  # third false
+    d0 = torch.nn.functional.normalize(
+        torch.tensor([[1.0, 0.1], [0.6, 0.8], [0.0, 1.0]]), dim=1
+    )
+    d1 = torch.nn.functional.normalize(
+        torch.tensor([[0.9, 0.5], [0.8, 0.6], [0.1, 1.0]]), dim=1
+    )
+    theta = torch.tensor([[0.3, -0.4, 0.2], [0.1, 0.5, -0.6]], dtype=torch.float64)
+    theta.requires_grad_(True)
+    logp = torch.log_softmax(theta, dim=1)  # (2 images, 3 pixels)
+    exact, marginal, own = 0.0, torch.zeros(2, 3, dtype=torch.float64), None
+    own = torch.zeros(2, 3, dtype=torch.float64)
+    for x0 in itertools.product(range(3), repeat=2):
+        for x1 in itertools.product(range(3), repeat=2):
+            a, b = list(x0), list(x1)
+            p = logp[0, a].sum() + logp[1, b].sum()
+            args = (d0[a], d1[b], pix0[a], pix1[b])
+            loss = _summed_loss(pair, *args)
+            exact = exact + p.exp() * loss
+            marg = _marginals(pair, *args)
+            mnn = sampling.mutual_nearest_neighbours(d0[a], d1[b], ratio=False)
+            losses = torch.as_tensor(
+                match_reward.match_losses(
+                    pair, pix0[a][mnn.idx0].numpy(), pix1[b][mnn.idx1].numpy(), PENALTY
+                )
+            )
+            owns = (
+                match_reward.point_losses(2, mnn.idx0, losses),
+                match_reward.point_losses(2, mnn.idx1, losses),
+            )
+            w = p.exp().detach()
+            for side, drawn in enumerate((a, b)):
+                for j, pixel in enumerate(drawn):
+                    marginal[side, pixel] += w * marg[side][j].double()
+                    own[side, pixel] += w * owns[side][j].double()
+    (grad,) = torch.autograd.grad(exact, theta)
+    # E[sum_j c_j grad log p(x_j)] with grad log p(x) = e_x - softmax: per image,
+    # the expected credit at each pixel minus softmax times its total.
+    probs = logp.exp().detach()
+
+    def expected(credit):
+        return credit - probs * credit.sum(1, keepdim=True)
+
+    torch.testing.assert_close(expected(marginal), grad)
+    assert (expected(own) - grad).abs().max() > 0.01
+
+
+def test_the_learner_weights_each_point_by_its_marginal_over_other_samples():
+    """``keypoint_credit=marginal``: the same draws as ``own``; each point's
+    advantage is L(X) - L(X without it), recomputed from scratch on the
+    learner's descriptors, minus the mean of the image's other samples."""
+    cfg = with_overrides(
+        _config(), sampling=dict(keypoint_credit="marginal", replacement=True)
+    )
+    learner, pair, s, _ = _sample(cfg, graph=False)
+    own = _sample(with_overrides(cfg, sampling=dict(keypoint_credit="own")), False)
+    for a, b in zip(own[2].replay.kpt_idx, s.replay.kpt_idx, strict=True):
+        assert torch.equal(a, b)
+    kpt_adv, _ = s.replay.advantages
+    images = (pair.image0, pair.image1)
+    descs, pixels = [], []
+    for image, idx, support in zip(
+        images, s.replay.kpt_idx, s.replay.support, strict=True
+    ):
+        _, desc = learner.policy.redraw(image, idx, support)  # (S, N, D)
+        descs.append(desc.detach())
+        pixels.append(sampling.index_to_pixel(idx, image.shape[1]))  # (S, N, 2)
+    nX = cfg.sampling.keypoint_samples
+    marg = np.zeros((2, nX, cfg.sampling.num_keypoints))
+    for x in range(nX):
+        args = [descs[0][x], descs[1][x], pixels[0][x], pixels[1][x]]
+        full = _summed_loss(pair, *args)
+        for side in (0, 1):
+            for j in range(args[side].shape[0]):
+                keep = torch.arange(args[side].shape[0]) != j
+                parts = list(args)
+                parts[side], parts[side + 2] = parts[side][keep], parts[side + 2][keep]
+                marg[side, x, j] = full - _summed_loss(pair, *parts)
+    assert np.abs(marg).sum() > 0, "no point changes anything"
+    for side in (0, 1):
+        means = marg[side].mean(1)
+        others = (means.sum() - means) / (nX - 1)
+        expected = marg[side] - others[:, None]
+        assert np.allclose(kpt_adv[side].numpy(), expected, atol=1e-5)
+
+
+def test_marginal_credit_without_replacement_is_refused():
+    bad = with_overrides(
+        Config(), sampling=dict(keypoint_credit="marginal", replacement=False)
+    )
+    with pytest.raises(ConfigError, match="marginal needs sampling.replacement"):
         check_config(bad)
