@@ -96,7 +96,8 @@ def marginal_losses(
             # s: (points of the removed side's image, points of the other)
             n_removed, n_other = s.shape
             own = point_losses(n_removed, (mnn.idx0, mnn.idx1)[side], losses)
-            if n_removed < 2:
+            if n_removed < 2 or n_other == 0:
+                # Nothing is left to match, or nothing was: L(X - i) is 0.
                 out.append(own)
                 continue
             # First index among ties, as mutual_nearest_neighbours resolves them.
@@ -113,8 +114,9 @@ def marginal_losses(
                 dtype=losses.dtype,
                 device=losses.device,
             )
-            lost = torch.zeros_like(own).index_add(0, nearest[m], gained)
-            out.append(own - lost)
+            # The loss of the matches each removal would form.
+            formed = torch.zeros_like(own).index_add(0, nearest[m], gained)
+            out.append(own - formed)
     return out[0], out[1]
 
 
