@@ -52,20 +52,24 @@ def bootstrap_distribution(
     """``statistic(b[idx]) - statistic(a[idx])`` for ``resamples`` index vectors
     ``idx`` drawn with replacement from the ``n`` pairs, ``(resamples,)``.
 
-    ``a`` and ``b`` are ``(n,)``, or ``(n, S)`` for ``S`` repeated measurements of
-    each pair (RANSAC under S seeds): a resampled pair carries all of its S
-    values, and the statistic reads them flattened."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if a.shape != b.shape or a.ndim not in (1, 2) or len(a) == 0:
+    ``a`` and ``b`` are ``(n,)``, or ``(n, S_a)`` and ``(n, S_b)`` for repeated
+    measurements of each pair (RANSAC under several seeds): a resampled pair
+    carries all of its values, and the statistic reads each method's flattened.
+    The counts may differ: a reference measured under more seeds brings less of
+    its own RANSAC luck into every comparison against it."""
+    a, b = (np.asarray(x, np.float64) for x in (a, b))
+    if a.ndim not in (1, 2) or b.ndim not in (1, 2) or len(a) != len(b) or not len(a):
         raise ValueError(
-            f"paired samples of one shape (n,) or (n, S) needed, got {a.shape} "
-            f"and {b.shape}"
+            f"paired samples of shapes (n,) or (n, S) with one n needed, got "
+            f"{a.shape} and {b.shape}"
         )
+    a2, b2 = a.reshape(len(a), -1), b.reshape(len(b), -1)  # (n, S_a), (n, S_b)
+    s_a = a2.shape[1]
 
-    def diff(ab: np.ndarray) -> float:  # ab (n, 2) or (n, 2, S): one row per pair
-        return statistic(ab[:, 1].reshape(-1)) - statistic(ab[:, 0].reshape(-1))
+    def diff(ab: np.ndarray) -> float:  # ab (n, S_a + S_b): one row per pair
+        return statistic(ab[:, s_a:].reshape(-1)) - statistic(ab[:, :s_a].reshape(-1))
 
-    return bootstrap_statistic(np.stack([a, b], axis=1), diff, resamples, seed)
+    return bootstrap_statistic(np.concatenate([a2, b2], axis=1), diff, resamples, seed)
 
 
 def paired_bootstrap(

@@ -35,8 +35,9 @@ from common.metrics import scene_summary
 class CompareConfig:
     a: tuple[str, ...] = ()
     """Reference method: LABEL (of --results) or FILE:LABEL; FILE:LABEL repeated
-    for evaluations of the same pairs under different seeds, matched in order
-    with --b's (pooled per pair)."""
+    for evaluations of the same pairs under different seeds (pooled per pair; as
+    many or as few as --b's: a reference under more seeds brings less of its own
+    RANSAC luck into the difference)."""
     b: tuple[str, ...] = ()
     """Compared method: LABEL (of --results) or FILE:LABEL, repeated as --a."""
     results: tuple[str, ...] = ()
@@ -112,8 +113,12 @@ def compare(
 
 
 def markdown(result: dict, label_a: str, label_b: str) -> str:
-    seeds = next(iter(result.values()))["seeds"][0]
-    pooled = f", each pair under {seeds} seeds" if seeds > 1 else ""
+    s_a, s_b = next(iter(result.values()))["seeds"]
+    pooled = ""
+    if s_a == s_b > 1:
+        pooled = f", each pair under {s_a} seeds"
+    elif s_a != s_b:
+        pooled = f", each pair under {s_a} seeds for a and {s_b} for b"
     lines = [
         f"b = {label_b}, a = {label_a}; differences b - a with 95 % paired "
         f"bootstrap intervals over pairs{pooled}",
@@ -143,19 +148,15 @@ def markdown(result: dict, label_a: str, label_b: str) -> str:
 
 
 def _runs(cfg: CompareConfig) -> tuple[list[Runs], list[Runs]]:
-    """Each method's evaluations, one per seed, in matching order."""
+    """Each method's evaluations, one per seed."""
     if not cfg.a or not cfg.b:
         raise ValueError("a and b: both methods are needed (LABEL or FILE:LABEL)")
     if len(cfg.a) > 1 or len(cfg.b) > 1:
         specs = cfg.a + cfg.b
-        if (
-            cfg.results
-            or len(cfg.a) != len(cfg.b)
-            or any(".json:" not in s for s in specs)
-        ):
+        if cfg.results or any(".json:" not in s for s in specs):
             raise ValueError(
-                "a, b: repeated, each is FILE:LABEL, as many for --a as for --b "
-                f"(one per seed) and no --results (got --a {', '.join(cfg.a)}; "
+                "a, b: repeated, each is FILE:LABEL (one per seed) and no "
+                f"--results (got --a {', '.join(cfg.a)}; "
                 f"--b {', '.join(cfg.b)})"
             )
         return (

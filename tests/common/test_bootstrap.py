@@ -63,6 +63,26 @@ def test_auc_differences_keys_and_values():
 def test_unpaired_lengths_fail():
     with pytest.raises(ValueError, match="paired"):
         bootstrap_distribution([1.0], [1.0, 2.0], np.mean)
+    with pytest.raises(ValueError, match="one n"):
+        bootstrap_distribution(np.zeros((2, 3)), np.zeros((3, 3)), np.mean)
+
+
+def test_unequal_seed_counts_resample_each_pair_with_all_its_values():
+    """a under one seed, b under three: of the resampled pair multisets {0, 0},
+    {0, 1}, {1, 1} (probabilities 1/4, 1/2, 1/4), mean(b) - mean(a) is
+    1 - 0, (3 + 6) / 6 - 1 and 2 - 2 (worked by hand)."""
+    a = np.array([[0.0], [2.0]])
+    b = np.array([[1.0, 1.0, 1.0], [0.0, 0.0, 6.0]])
+    dist = bootstrap_distribution(a, b, np.mean, resamples=40_000, seed=3)
+    assert set(np.round(dist, 6)) == {1.0, 0.5, 0.0}
+    for value, p in ((1.0, 0.25), (0.5, 0.5), (0.0, 0.25)):
+        freq = np.mean(np.isclose(dist, value))
+        assert abs(freq - p) < 4 * np.sqrt(p * (1 - p) / len(dist))
+    # (n,) is one seed: the same draws as (n, 1).
+    flat = bootstrap_distribution(a[:, 0], b, np.mean, resamples=500, seed=3)
+    np.testing.assert_array_equal(
+        flat, bootstrap_distribution(a, b, np.mean, resamples=500, seed=3)
+    )
 
 
 def test_one_sample_bootstrap_of_the_median_matches_enumerated_resamples():

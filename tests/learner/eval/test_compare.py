@@ -126,8 +126,9 @@ def test_the_command_line_writes_the_json_and_the_table(tmp_path, capsys):
 
 def test_separately_evaluated_methods_pool_their_seeds(tmp_path, capsys):
     """--a FILE:LABEL and --b FILE:LABEL repeated once per seed (each network in
-    its own files) give the same difference as the pooled AUCs computed here;
-    unequal counts, a bare label or --results beside them are refused."""
+    its own files) give the same difference as the pooled AUCs computed here,
+    with equal or unequal counts; a bare label or --results beside them are
+    refused."""
     from learner.cli import main
 
     names = ["p", "q", "r"]
@@ -149,10 +150,19 @@ def test_separately_evaluated_methods_pool_their_seeds(tmp_path, capsys):
     )
     assert saved["auc"]["auc@10"]["diff"] == pytest.approx(want)
     assert saved["seeds"] == [2, 2] and saved["pairs"] == 3
-    for bad in (flags[:-2], [*flags[:2], "--a", "xfeat", *flags[4:]]):
-        with pytest.raises(SystemExit):
-            main(["compare", *bad, "--output", str(out)])
-        assert "one per seed" in capsys.readouterr().err
+    # Unequal counts pool each method's own seeds: b's first seed alone here.
+    main(["compare", *flags[:-2], "--resamples", "50", "--output", str(out)])
+    saved = json.loads(out.read_text())["scenes"]["all"]
+    want = (
+        auc_exact(errors_b[0], (10,))["10"]
+        - auc_exact([*errors_a[0], *errors_a[1]], (10,))["10"]
+    )
+    assert saved["auc"]["auc@10"]["diff"] == pytest.approx(want)
+    assert saved["seeds"] == [2, 1]
+    assert "2 seeds for a and 1 for b" in out.with_suffix(".md").read_text()
+    with pytest.raises(SystemExit):
+        main(["compare", *flags[:2], "--a", "xfeat", *flags[4:], "--output", str(out)])
+    assert "one per seed" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["compare", *flags, "--results", str(tmp_path / "a0.json")])
     assert "no --results" in capsys.readouterr().err
