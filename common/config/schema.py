@@ -41,7 +41,9 @@ class DataConfig:
     """Yi layout: keep pairs whose covisibility value exceeds this."""
     min_overlap: float | None = None
     """colmap/nerf: least overlap of a pair (shared 3D points over the smaller
-    view's); None: the reader's default (colmap 0.1, nerf 0.3)."""
+    view's); None: the reader's default (colmap 0.1, nerf 0.3). This and the
+    next three choose the training pairs (and held-out images' pairs under
+    ``split_images``); ``val_path`` folders keep the defaults, as ``rfp eval``."""
     max_overlap: float | None = None
     """colmap/nerf: most overlap of a pair; None: the default (colmap 0.9, nerf 1)."""
     min_angle: float | None = None

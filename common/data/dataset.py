@@ -114,15 +114,19 @@ def build_dataset(cfg: DataConfig, split: str) -> PairDataset:
             f"data.source: unknown source {cfg.source!r}; choices: {', '.join(SOURCES)}"
         )
 
+    # The pair criteria choose what training learns from. Validation folders
+    # (val_path) keep their readers' defaults, as `rfp eval` reads them, so the
+    # curve during training predicts the held-out evaluation of the same folders.
+    own_bounds = split == "train" or cfg.val_path is None
+
     def open_one(path: str, layout: str | None, expect: str | None = None):
         found = layout or detect_layout(path)
         if expect is not None and found != expect:
             raise ConfigError(
                 f"data.source is {expect} but {path} holds the {found} layout"
             )
-        folder = open_folder(
-            path, found, cfg.vis_threshold, cfg.max_image_dim, pair_bounds(found, cfg)
-        )
+        bounds = pair_bounds(found, cfg if own_bounds else None)
+        folder = open_folder(path, found, cfg.vis_threshold, cfg.max_image_dim, bounds)
         if cfg.split_images is None:
             return folder
         return ImageSplit(folder, cfg.split_images, split)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -109,6 +110,9 @@ def test_colmap_and_nerf_layouts(tmp_path):
     narrow = build_dataset(cfg, "train")
     assert narrow.bounds.max_angle == 20.0 and narrow.bounds.min_overlap == 0.1
     assert 0 < len(narrow) < len(ds)
+    # A validation folder keeps the reader's defaults: the pairs rfp eval reads.
+    held = build_dataset(replace(cfg, path=str(fox), val_path=str(room)), "val")
+    assert held.bounds.max_angle == 40.0 and len(held) == 239
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ds = build_dataset(
