@@ -232,9 +232,10 @@ def run_arm(
     control: bool,
 ) -> dict:
     """One arm of the learning experiment, self-contained so that the two arms can
-    run in two processes: build the data and the model, measure the undamaged and
-    damaged model (training arm only), train ``steps`` steps (``control``: with
-    shuffled losses), measure again. Plain values only."""
+    run in two processes: build the data and the model, measure the undamaged
+    (control arm) or the damaged model (training arm: each process measures one
+    of them, the same fixed samples either way), train ``steps`` steps
+    (``control``: with shuffled losses), measure again. Plain values only."""
     from common.config import load_config
     from common.data import build_dataset
     from common.models.disk import load_disk
@@ -267,6 +268,7 @@ def run_arm(
             (score, desc), (heat, desc_ref) = model(image), disk(image)
         out["is_disk"] = torch.equal(score[:, :1], heat) and torch.equal(desc, desc_ref)
         out["mask_pixels"] = int(score[:, 1].sum())
+    else:
         measure("undamaged")
     with torch.no_grad():
         model.beta.fill_(beta_damaged)

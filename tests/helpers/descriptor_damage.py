@@ -93,7 +93,8 @@ def run_arm(
     control: bool,
 ) -> dict:
     """One arm, self-contained for a process of its own: build the data and the
-    model, measure the undamaged and damaged model (training arm only), train
+    model, measure the undamaged (control arm) or the damaged model (training
+    arm; one measurement less on each process's path), train
     ``steps`` steps with every parameter in Adam (XFeat's at ``train.lr_features``,
     ``gamma`` at ``lr_gamma``; ``control``: shuffled losses), measure again.
     Plain values only."""
@@ -117,7 +118,7 @@ def run_arm(
             ev = evaluate(model, eval_config, pairs, eval_seed)
             out["eval"][name, split] = dataclasses.asdict(ev)
 
-    if not control:
+    if control:
         measure("undamaged")
     with torch.no_grad():
         model.gamma.fill_(gamma_damaged)

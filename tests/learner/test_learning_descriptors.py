@@ -17,7 +17,8 @@ module (two arms in two processes, under a minute on two cores):
   the same black box, 64 runs a pair.
 
 Measured while writing it, on the held-out pairs: undamaged 27.3, damaged 35.5,
-trained 26.8 (gamma -0.005), control 33.2 (gamma +0.42). With the match term's
+trained 26.8 (gamma -0.005), control 33.2 (gamma +0.42); on today's code (session
+25): 26.8, 35.1, 29.0 (gamma -0.12) and 39.9 (gamma +0.75). With the match term's
 sign flipped in ``reinforce_surrogate``, gamma rose to 1.16 and the loss to 42.4:
 four of these tests fail on a wrong-direction descriptor or match gradient.
 Run with ``pytest -s`` to see the numbers.
