@@ -26,8 +26,9 @@ class FeatureOptions:
     networks, and the test procedure's detection. A stage's config inherits them."""
 
     features: tuple[str, ...] = ()
-    """Methods, each ``NAME[:WEIGHTS]`` with NAME xfeat, superpoint, disk or
-    rootsift."""
+    """Methods, each ``[LABEL=]NAME[:WEIGHTS]`` with NAME xfeat, superpoint, disk
+    or rootsift; LABEL names it in the results (default NAME, or
+    NAME:<weights file stem>), so scripts can compare runs by names they chose."""
     weights: str | None = None
     """Weights of the single --features method given without inline weights."""
     max_keypoints: int = 2000
@@ -115,36 +116,50 @@ def parse_data(text: str) -> DataSpec:
 
 
 def parse_methods(specs: tuple[str, ...], weights: str | None) -> list[MethodSpec]:
-    """``NAME[:WEIGHTS]`` specs to methods with unique labels (NAME, or
-    ``NAME:<weights file stem>``; a repeated label gets ``#2``, ``#3``)."""
+    """``[LABEL=]NAME[:WEIGHTS]`` specs to methods with unique labels: LABEL as
+    given (two alike are refused), else NAME or ``NAME:<weights file stem>``, a
+    repeated one with ``#2``, ``#3``."""
     if not specs:
         raise ValueError(f"--features: give at least one of {', '.join(FEATURE_NAMES)}")
     out: list[MethodSpec] = []
     for text in specs:
-        name, sep, path = text.partition(":")
+        label, eq, method = text.partition("=")
+        # "=" after the first ":" belongs to a weights path, not to a label.
+        if not eq or ":" in label:
+            label, method = "", text
+        elif not label:
+            raise ValueError(f"--features {text!r}: empty label before '='")
+        name, sep, path = method.partition(":")
         if name not in FEATURE_NAMES:
             raise ValueError(
                 f"--features {text!r}: unknown features {name!r}; choices: "
-                f"{', '.join(FEATURE_NAMES)} (syntax NAME[:WEIGHTS])"
+                f"{', '.join(FEATURE_NAMES)} (syntax [LABEL=]NAME[:WEIGHTS])"
             )
-        out.append(MethodSpec(name, path if sep else None, ""))
+        out.append(MethodSpec(name, path if sep else None, label))
     if weights is not None:
         if len(out) != 1 or out[0].weights is not None:
             raise ValueError(
                 "--weights applies to a single --features without inline weights; "
                 "with several methods write --features NAME:WEIGHTS"
             )
-        out[0] = MethodSpec(out[0].features, weights, "")
+        out[0] = MethodSpec(out[0].features, weights, out[0].label)
     for m in out:
         if m.features == "rootsift" and m.weights is not None:
             raise ValueError(f"--features rootsift takes no weights (got {m.weights})")
+    given = [m.label for m in out if m.label]
+    for lab in given:
+        if given.count(lab) > 1:
+            raise ValueError(f"--features: the label {lab!r} is given twice")
     labels: list[str] = []
     for m in out:
+        if m.label:
+            labels.append(m.label)
+            continue
         base = (
             m.features if m.weights is None else f"{m.features}:{Path(m.weights).stem}"
         )
         label, k = base, 1
-        while label in labels:
+        while label in labels or label in given:
             k += 1
             label = f"{base}#{k}"
         labels.append(label)

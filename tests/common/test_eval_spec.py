@@ -38,6 +38,31 @@ def test_parse_methods_labels_and_errors():
         parse_methods((), None)
 
 
+def test_parse_methods_takes_labels_before_an_equals_sign():
+    specs = parse_methods(
+        ("tuned=xfeat:/r/weights/xfeat.pth", "xfeat:/k/a=b.pt", "xfeat", "xfeat"),
+        None,
+    )
+    assert [(s.label, s.features, s.weights) for s in specs] == [
+        ("tuned", "xfeat", "/r/weights/xfeat.pth"),
+        ("xfeat:a=b", "xfeat", "/k/a=b.pt"),  # "=" inside the path: no label
+        ("xfeat", "xfeat", None),
+        ("xfeat#2", "xfeat", None),
+    ]
+    # An automatic label steps around a given one; --weights keeps the label.
+    auto = parse_methods(("xfeat=disk", "xfeat"), None)
+    assert [s.label for s in auto] == ["xfeat", "xfeat#2"]
+    assert [s.features for s in auto] == ["disk", "xfeat"]
+    only = parse_methods(("pre=xfeat",), "/w.pth")[0]
+    assert (only.label, only.weights) == ("pre", "/w.pth")
+    with pytest.raises(ValueError, match="'a' is given twice"):
+        parse_methods(("a=xfeat", "a=disk"), None)
+    with pytest.raises(ValueError, match="empty label"):
+        parse_methods(("=xfeat",), None)
+    with pytest.raises(ValueError, match="unknown features 'xfet'"):
+        parse_methods(("a=xfet",), None)
+
+
 def test_parse_data_and_layout(tmp_path):
     assert parse_data("outdoor:/x/y") == parse_data("outdoor:/x/y")
     assert parse_data("indoor:/x").kind == "indoor"
