@@ -89,22 +89,38 @@ def marginal_losses(
     of a drawn pixel is its own second nearest and gives its match back: 0.
     """
     d0, d1 = desc[0].detach(), desc[1].detach()
+    N, M = d0.shape[0], d1.shape[0]
+    own = [point_losses(n, idx, losses) for n, idx in ((N, mnn.idx0), (M, mnn.idx1))]
+    if N == 0 or M == 0:
+        return own[0], own[1]  # nothing was matched and nothing would be
     with torch.no_grad():
         sim = d0 @ d1.transpose(-1, -2)  # (N, M)
+        # Nearest neighbours both ways, first index among ties (copies of a
+        # pixel), as mutual_nearest_neighbours resolves them.
+        row_best, col_best = sim.argmax(1), _first_max_per_column(sim)  # (N,), (M,)
+        masked = sim.clone()
         out = []
-        for side, s in enumerate((sim, sim.transpose(0, 1))):
-            # s: (points of the removed side's image, points of the other)
-            n_removed, n_other = s.shape
-            own = point_losses(n_removed, (mnn.idx0, mnn.idx1)[side], losses)
-            if n_removed < 2 or n_other == 0:
-                # Nothing is left to match, or nothing was: L(X - i) is 0.
-                out.append(own)
+        for side in (0, 1):
+            n_removed, n_other = (N, M) if side == 0 else (M, N)
+            if n_removed < 2:
+                # Nothing is left to match: L(X - i) is 0.
+                out.append(own[side])
                 continue
-            # First index among ties, as mutual_nearest_neighbours resolves them.
-            nearest = s.argmax(0)  # (n_other,)
-            second = s.scatter(0, nearest[None], -torch.inf).argmax(0)
-            back = s.argmax(1)  # (n_removed,)
-            new = back[second] == torch.arange(n_other, device=s.device)
+            other = torch.arange(n_other, device=sim.device)
+            # Per point of the other image: its nearest on the removed side, its
+            # second nearest (the nearest masked out) and the removed side's
+            # nearest back; only contiguous passes (an argmax over dim 0 runs
+            # strided, several times slower on CPU).
+            if side == 0:
+                nearest, back = col_best, row_best
+                masked[nearest, other] = -torch.inf
+                second = _first_max_per_column(masked)
+                masked[nearest, other] = sim[nearest, other]
+            else:
+                nearest, back = row_best, col_best
+                masked[other, nearest] = -torch.inf
+                second = masked.argmax(1)
+            new = back[second] == other
             k, m = second[new], torch.nonzero(new)[:, 0]
             pts = (kpts[side][k], kpts[1 - side][m])
             if side == 1:
@@ -115,9 +131,16 @@ def marginal_losses(
                 device=losses.device,
             )
             # The loss of the matches each removal would form.
-            formed = torch.zeros_like(own).index_add(0, nearest[m], gained)
-            out.append(own - formed)
+            formed = torch.zeros_like(own[side]).index_add(0, nearest[m], gained)
+            out.append(own[side] - formed)
     return out[0], out[1]
+
+
+def _first_max_per_column(s: torch.Tensor) -> torch.Tensor:
+    """``(C,)``: per column of ``s`` ``(R, C)`` the first row attaining its
+    maximum (``s.argmax(0)``'s rule), through the column maxima as values."""
+    rows = torch.arange(s.shape[0], device=s.device)[:, None]  # (R, 1)
+    return torch.where(s == s.amax(0), rows, s.shape[0]).amin(0)
 
 
 def sample_loo(values: torch.Tensor) -> torch.Tensor:
