@@ -94,11 +94,13 @@ def marginal_losses(
     if N == 0 or M == 0:
         return own[0], own[1]  # nothing was matched and nothing would be
     with torch.no_grad():
+        # Both orientations contiguous, so every neighbour search below is an
+        # argmax along rows (first index among ties, copies of a pixel, as
+        # mutual_nearest_neighbours resolves them); an argmax over dim 0 runs
+        # strided, at about three times the cost on CPU.
         sim = d0 @ d1.transpose(-1, -2)  # (N, M)
-        # Nearest neighbours both ways, first index among ties (copies of a
-        # pixel), as mutual_nearest_neighbours resolves them.
-        row_best, col_best = sim.argmax(1), _first_max_per_column(sim)  # (N,), (M,)
-        masked = sim.clone()
+        sims = (sim, sim.transpose(0, 1).contiguous())  # (N, M), (M, N)
+        nearest_of = [s.argmax(1) for s in sims]  # (N,) in image 1, (M,) in image 0
         out = []
         for side in (0, 1):
             n_removed, n_other = (N, M) if side == 0 else (M, N)
@@ -106,20 +108,14 @@ def marginal_losses(
                 # Nothing is left to match: L(X - i) is 0.
                 out.append(own[side])
                 continue
-            other = torch.arange(n_other, device=sim.device)
-            # Per point of the other image: its nearest on the removed side, its
-            # second nearest (the nearest masked out) and the removed side's
-            # nearest back; only contiguous passes (an argmax over dim 0 runs
-            # strided, several times slower on CPU).
-            if side == 0:
-                nearest, back = col_best, row_best
-                masked[nearest, other] = -torch.inf
-                second = _first_max_per_column(masked)
-                masked[nearest, other] = sim[nearest, other]
-            else:
-                nearest, back = row_best, col_best
-                masked[other, nearest] = -torch.inf
-                second = masked.argmax(1)
+            # Per point m of the other image: its nearest on the removed side,
+            # its second nearest (the nearest masked out, in place: nothing
+            # reads the matrix after) and the removed side's nearest back.
+            s = sims[1 - side]  # (n_other, n_removed)
+            other = torch.arange(n_other, device=s.device)
+            nearest, back = nearest_of[1 - side], nearest_of[side]
+            s[other, nearest] = -torch.inf
+            second = s.argmax(1)
             new = back[second] == other
             k, m = second[new], torch.nonzero(new)[:, 0]
             pts = (kpts[side][k], kpts[1 - side][m])
@@ -134,13 +130,6 @@ def marginal_losses(
             formed = torch.zeros_like(own[side]).index_add(0, nearest[m], gained)
             out.append(own[side] - formed)
     return out[0], out[1]
-
-
-def _first_max_per_column(s: torch.Tensor) -> torch.Tensor:
-    """``(C,)``: per column of ``s`` ``(R, C)`` the first row attaining its
-    maximum (``s.argmax(0)``'s rule), through the column maxima as values."""
-    rows = torch.arange(s.shape[0], device=s.device)[:, None]  # (R, 1)
-    return torch.where(s == s.amax(0), rows, s.shape[0]).amin(0)
 
 
 def sample_loo(values: torch.Tensor) -> torch.Tensor:
