@@ -71,7 +71,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "learner.diagnose",
         "gradient SNR; its transfer to held-out pairs; the reward's noise by source; "
         "training vs test key points; reward pull; a run's shift; its objective "
-        "on unseen pairs",
+        "on unseen pairs; how far runs moved and whether they agree",
         "output",
     ),
     "calibrate": (

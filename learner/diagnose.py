@@ -48,6 +48,11 @@ against the configured one under training's key-point distribution,
 ``--estimates`` draws a pair on ``--pairs`` pairs of ``--split``, the same draws
 for every network; ``--scale s`` adds each network's displacement times ``s``
 (:mod:`learner.objective`). Writes ``objective.json`` and ``objective.md``.
+
+``displacement``: how far each ``--weights`` network moved from the configured
+one, per parameter tensor, and the cosine between every two networks' moves: do
+two seeds of a run agree, and differ from a control (:mod:`learner.displacement`;
+reads no data)? Writes ``displacement.json`` and ``displacement.md``.
 """
 
 from __future__ import annotations
@@ -69,19 +74,29 @@ from common.data.errors import BadInputError
 from common.data.multi import spread_indices
 from common.models.registry import build_backbone
 from learner import credit, objective, reward_noise, transfer
+from learner.displacement import displacement_table, displacements
 from learner.keypoint_match import keypoint_match
 from learner.measuring import measuring, weights_networks
 from learner.shift import measure_shift, shift_table
 from learner.snr import collect_grads, snr_from_samples
 
-WHATS = ("snr", "transfer", "reward", "keypoints", "credit", "shift", "objective")
+WHATS = (
+    "snr",
+    "transfer",
+    "reward",
+    "keypoints",
+    "credit",
+    "shift",
+    "objective",
+    "displacement",
+)
 
 
 @dataclass(frozen=True)
 class DiagnoseConfig:
     what: str = "snr"
-    """Which measurement: snr, transfer, reward, keypoints, credit, shift or
-    objective."""
+    """Which measurement: snr, transfer, reward, keypoints, credit, shift,
+    objective or displacement."""
     config: str | None = None
     """Training YAML or preset whose run is measured."""
     overrides: tuple[str, ...] = ()
@@ -107,8 +122,9 @@ class DiagnoseConfig:
     """snr, transfer: modules or parameters below a group, by dotted path
     (``heatmap_head.2.weight``), reported as groups of their own as well."""
     weights: tuple[str, ...] = ()
-    """shift, objective: weights files of the configured backbone to set against
-    the configured network, each NAME=PATH or PATH (named by its file name)."""
+    """shift, objective, displacement: weights files of the configured backbone to
+    set against the configured network, each NAME=PATH or PATH (named by its file
+    name)."""
     scales: tuple[float, ...] = ()
     """objective: also each network's displacement from the configured one times
     each of these factors (a line search along what a run moved)."""
@@ -268,6 +284,8 @@ def main(cfg: DiagnoseConfig) -> Path:
         return transfer.run(
             config, pairs_a, pairs_b, cfg.estimates, cfg.groups, out, meta
         )
+    if cfg.what == "displacement":
+        return _displacement(config, cfg.weights, out)
     pairs = spread_pairs(build_dataset(config.data, cfg.split), cfg.pairs)
     if cfg.what == "snr":
         result = measure_snr(config, pairs, cfg.estimates, cfg.groups)
@@ -302,6 +320,19 @@ def main(cfg: DiagnoseConfig) -> Path:
     (out / "keypoints.md").write_text(table + "\n")
     print(table)
     return out / "keypoints.json"
+
+
+def _displacement(config: Config, weights: tuple[str, ...], out: Path) -> Path:
+    if not weights:
+        raise ValueError("--what displacement needs --weights PATH (once per network)")
+    reference, _ = build_backbone(config.model)
+    states = {n: m.state_dict() for n, m in weights_networks(config, weights).items()}
+    result = displacements(reference.state_dict(), states)
+    (out / "displacement.json").write_text(json.dumps(result, indent=1))
+    table = displacement_table(result)
+    (out / "displacement.md").write_text(table + "\n")
+    print(table)
+    return out / "displacement.json"
 
 
 def _shift(config: Config, pairs: list, weights: tuple[str, ...], out: Path) -> Path:
