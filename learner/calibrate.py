@@ -85,10 +85,16 @@ def level_shift(model: XFeat, outputs: list, target: float, hi: float = 8.0) -> 
     lo = 0.0
     if mean_count(model, outputs, lo) >= target:
         return 0.0
-    if mean_count(model, outputs, hi) < target:
+    reach = mean_count(model, outputs, hi)
+    if reach < target:
+        # Past a few units the sigmoid is near 1 everywhere: what is left below
+        # the threshold is the cell softmax's doing, which this lever cannot move.
         raise ValueError(
             f"calibrate: the target count {target:.0f} is beyond what shifts up to "
-            f"{hi} reach"
+            f"{hi} reach ({mean_count(model, outputs, lo):.0f} candidates per "
+            f"image unshifted, {reach:.0f} at {hi}): with the reliability "
+            "saturated, the cell softmax (the key-point head) limits the count; "
+            "use the weights uncalibrated"
         )
     for _ in range(30):
         mid = (lo + hi) / 2
