@@ -14,6 +14,7 @@ Everything runs on the tensors' device; nothing is copied to the CPU per draw.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -268,12 +269,30 @@ def _distance(sim: torch.Tensor) -> torch.Tensor:
 RATIO_EXCLUSION_RADIUS = 4
 
 
+class Nearest(NamedTuple):
+    """What :func:`mutual_nearest_neighbours` starts from, for a caller that
+    needs it again (the marginal credit): the dot products ``desc0 @ desc1.T``
+    ``(N, M)``, detached, and each row's argmax ``nn01`` ``(N,)``, the first
+    index among ties."""
+
+    sim: torch.Tensor
+    nn01: torch.Tensor
+
+
+def nearest(desc0: torch.Tensor, desc1: torch.Tensor) -> Nearest:
+    """:class:`Nearest` of descriptors ``(N, D)``, ``(M, D)`` with ``N, M > 0``."""
+    with torch.no_grad():
+        sim = desc0 @ desc1.transpose(-1, -2)  # (N, M)
+        return Nearest(sim, sim.argmax(dim=1))
+
+
 def mutual_nearest_neighbours(
     desc0: torch.Tensor,
     desc1: torch.Tensor,
     kpts1: torch.Tensor | None = None,
     exclude_radius: int = RATIO_EXCLUSION_RADIUS,
     ratio: bool = True,
+    near: Nearest | None = None,
 ) -> Matches:
     """Mutual nearest neighbours in L2 of L2-normalised descriptors ``(N, D)``,
     ``(M, D)``: the largest dot products, which order the pairs as the distances
@@ -298,15 +317,17 @@ def mutual_nearest_neighbours(
     Only the K matches' distances carry a graph (:func:`match_distances`): the
     selection is a step function of the descriptors, and a graph through the whole
     ``(N, M)`` matrix would cost a backward pass of its size for K entries.
+
+    ``near``: :func:`nearest` of the same descriptors when the caller has it (it
+    is read, not changed); computed here otherwise.
     """
     N, M = desc0.shape[0], desc1.shape[0]
     if N == 0 or M == 0:
         empty = torch.zeros(0, dtype=torch.long, device=desc0.device)
         zeros = desc0.new_zeros(0)
         return Matches(empty, empty, zeros, zeros if ratio else None)
+    sim, nn01 = nearest(desc0, desc1) if near is None else near
     with torch.no_grad():
-        sim = desc0 @ desc1.transpose(-1, -2)  # (N, M)
-        nn01 = sim.argmax(dim=1)  # (N,)
         # Image 1's side through its column maxima, as values: an argmax over
         # dim 0 runs strided, at three times the cost on CPU. Row i is the
         # nearest neighbour of j = nn01[i] when it attains j's maximum, and of

@@ -173,9 +173,16 @@ class Learner:
         logp_matches, num_mnn, num_drawn, log_weights, tasks = [], [], [], [], []
         # reward=matches: per key-point sample, its MNN list and its draws' terms
         gt_lists, match_terms = [], []
+        marginal = sc.reward == "matches" and sc.keypoint_credit == "marginal"
         for x in range(nX):
+            # The marginal credit starts from the same similarities: built once.
+            near = (
+                sampling.nearest(desc0[x], desc1[x])
+                if marginal and desc0[x].shape[0] and desc1[x].shape[0]
+                else None
+            )
             mnn = sampling.mutual_nearest_neighbours(
-                desc0[x], desc1[x], kpts1[x], ratio=self.ngransac is not None
+                desc0[x], desc1[x], kpts1[x], ratio=self.ngransac is not None, near=near
             )
             k = sampling.num_match_draws(len(mnn), sc.match_fraction)
             draws = sampling.sample_matches(mnn.dist, nM, k, self.generator)  # (nM, k)
@@ -186,12 +193,19 @@ class Learner:
             m0 = kpts0[x][mnn.idx0].detach().cpu().numpy()  # (K, 2)
             m1 = kpts1[x][mnn.idx1].detach().cpu().numpy()
             if sc.reward == "matches":
-                drawn = (
-                    [(desc0[x], desc1[x]), (kpts0[x], kpts1[x])]
-                    if sc.keypoint_credit == "marginal"
-                    else []
+                penalty, threshold = sc.false_match_penalty, sc.match_threshold
+                losses = match_reward.list_losses(
+                    pair, m0, m1, penalty, threshold, draws.device
                 )
-                gt_lists.append((mnn, m0, m1, draws, *drawn))
+                drawn = (desc0[x], desc1[x]), (kpts0[x], kpts1[x])
+                point_marginals = (
+                    match_reward.marginal_losses(
+                        pair, *drawn, mnn, losses, penalty, threshold, near
+                    )
+                    if marginal
+                    else None
+                )
+                gt_lists.append((mnn, losses, draws, point_marginals))
                 match_terms.append(draw_terms)
             ratio = None if mnn.ratio is None else mnn.ratio.cpu().numpy()
             draws_np = draws.cpu().numpy()
@@ -213,11 +227,8 @@ class Learner:
         if sc.reward == "matches":
             tc = self.config.train
             advantages = match_reward.advantages(
-                pair,
                 gt_lists,
                 (idx0.shape[1], idx1.shape[1]),
-                sc.false_match_penalty,
-                sc.match_threshold,
                 # The control's permutation: its own stream, apart from the runs'.
                 np.random.default_rng([tc.seed, seed_step, pair_id, 0x5EED])
                 if tc.shuffle_losses

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from common.metrics import GT_INLIER_THRESHOLD_SQ, pair_gt_inlier_mask
-from common.sampling import Matches
+from common.sampling import Matches, Nearest, nearest
 from common.types import Pair
 
 
@@ -76,10 +76,13 @@ def marginal_losses(
     losses: torch.Tensor,
     penalty: float,
     threshold: float,
+    near: Nearest | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per image, ``(N,)`` and ``(M,)``: ``L(X) - L(X - x_j)`` for each draw of one
     key-point sample, ``L`` the summed loss ``losses`` ``(K,)`` of its MNN list
     ``mnn`` (from :func:`common.sampling.mutual_nearest_neighbours` on ``desc``).
+    ``near``: :func:`common.sampling.nearest` of ``desc`` if the caller has it
+    (that matching built it a moment before); its ``sim`` is overwritten.
 
     Without point i of image 0, no other point's nearest neighbour in image 1
     changes, and an image-1 point m whose nearest was i turns to its second
@@ -98,9 +101,9 @@ def marginal_losses(
         # argmax along rows (first index among ties, copies of a pixel, as
         # mutual_nearest_neighbours resolves them); an argmax over dim 0 runs
         # strided, at about three times the cost on CPU.
-        sim = d0 @ d1.transpose(-1, -2)  # (N, M)
+        sim, nn01 = nearest(d0, d1) if near is None else near  # (N, M), (N,)
         sims = (sim, sim.transpose(0, 1).contiguous())  # (N, M), (M, N)
-        nearest_of = [s.argmax(1) for s in sims]  # (N,) in image 1, (M,) in image 0
+        nearest_of = [nn01, sims[1].argmax(1)]  # (N,) in image 1, (M,) in image 0
         out = []
         for side in (0, 1):
             n_removed, n_other = (N, M) if side == 0 else (M, N)
@@ -113,8 +116,8 @@ def marginal_losses(
             # reads the matrix after) and the removed side's nearest back.
             s = sims[1 - side]  # (n_other, n_removed)
             other = torch.arange(n_other, device=s.device)
-            nearest, back = nearest_of[1 - side], nearest_of[side]
-            s[other, nearest] = -torch.inf
+            first, back = nearest_of[1 - side], nearest_of[side]
+            s[other, first] = -torch.inf
             second = s.argmax(1)
             new = back[second] == other
             k, m = second[new], torch.nonzero(new)[:, 0]
@@ -127,7 +130,7 @@ def marginal_losses(
                 device=losses.device,
             )
             # The loss of the matches each removal would form.
-            formed = torch.zeros_like(own[side]).index_add(0, nearest[m], gained)
+            formed = torch.zeros_like(own[side]).index_add(0, first[m], gained)
             out.append(own[side] - formed)
     return out[0], out[1]
 
@@ -164,12 +167,25 @@ def shuffled(adv: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
     return adv.flatten()[order].view_as(adv)
 
 
-def advantages(
+def list_losses(
     pair: Pair,
-    samples: list[tuple[Matches, np.ndarray, np.ndarray, torch.Tensor]],
-    sizes: tuple[int, int],
+    m0: np.ndarray,
+    m1: np.ndarray,
     penalty: float,
     threshold: float,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor:
+    """:func:`match_losses` of one key-point sample's MNN list, ``(K,)`` float32."""
+    return torch.as_tensor(
+        match_losses(pair, m0, m1, penalty, threshold),
+        dtype=torch.float32,
+        device=device,
+    )
+
+
+def advantages(
+    samples: list[tuple[Matches, torch.Tensor, torch.Tensor, tuple | None]],
+    sizes: tuple[int, int],
     control: np.random.Generator | None = None,
     credit: str = "own",
 ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -177,11 +193,13 @@ def advantages(
     key-point sample's match draws ``(n_M, k)``.
 
     Args:
-        samples: per key-point sample, its MNN list, the matches' pixels ``m0``,
-            ``m1`` ``(K, 2)``, the draws ``(n_M, k)`` into the list and (for
-            ``marginal``) the sample's descriptors and key points, per image.
+        samples: per key-point sample, its MNN list, the list's losses ``(K,)``
+            (:func:`list_losses`), the draws ``(n_M, k)`` into the list and, for
+            ``marginal``, its :func:`marginal_losses` (None otherwise). The
+            marginal comes computed: it needs the sample's ``(N, M)`` similarity,
+            which is freed before the next sample is drawn rather than held for
+            all of them.
         sizes: the key points drawn per sample in image 0 and image 1.
-        penalty, threshold: as :func:`match_losses`.
         control: a generator for the shuffled-loss control, which permutes each
             image's and each sample's advantages; None: the reward itself.
         credit: ``own`` (each point its match's loss), ``sample`` (each point
@@ -190,19 +208,12 @@ def advantages(
     """
     points: tuple[list, list] = ([], [])
     match_adv, totals = [], []
-    for mnn, m0, m1, draws, *drawn in samples:
-        losses = torch.as_tensor(
-            match_losses(pair, m0, m1, penalty, threshold),
-            dtype=torch.float32,
-            device=draws.device,
-        )  # (K,)
+    for mnn, losses, draws, marginal in samples:
         if credit == "sample":
             totals.append(losses.sum())
         elif credit == "marginal":
-            desc, kpts = drawn
-            marginal = marginal_losses(
-                pair, desc, kpts, mnn, losses, penalty, threshold
-            )
+            if marginal is None:
+                raise ValueError("credit 'marginal': a sample's marginal is missing")
             for side in (0, 1):
                 points[side].append(marginal[side])
         else:

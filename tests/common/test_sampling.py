@@ -332,6 +332,13 @@ def test_mnn_equals_argmin_of_the_distance_matrix_both_ways_with_copies():
     assert len(expected) > 100
     assert list(zip(m.idx0.tolist(), m.idx1.tolist(), strict=True)) == expected
     assert len(set(m.idx1.tolist())) == len(m)
+    # Handed its similarities (as the marginal credit's caller does), the same
+    # matches and ratios, and the similarities left as they were.
+    near = sampling.nearest(desc0, desc1)
+    before = near.sim.clone()
+    shared = sampling.mutual_nearest_neighbours(desc0, desc1, near=near)
+    assert torch.equal(shared.idx0, m.idx0) and torch.equal(shared.idx1, m.idx1)
+    assert torch.equal(shared.ratio, m.ratio) and torch.equal(near.sim, before)
 
 
 def test_mnn_distances_and_gradient_equal_the_full_matrix_ones():

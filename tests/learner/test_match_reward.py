@@ -300,8 +300,10 @@ def _summed_loss(pair, d0, d1, k0, k1) -> float:
     return float(match_reward.match_losses(pair, m0, m1, PENALTY).sum())
 
 
-def _marginals(pair, d0, d1, k0, k1):
-    mnn = sampling.mutual_nearest_neighbours(d0, d1, ratio=False)
+def _marginals(pair, d0, d1, k0, k1, shared=False):
+    """``shared``: the matching's similarities handed on, as the learner does."""
+    near = sampling.nearest(d0, d1) if shared and len(d0) and len(d1) else None
+    mnn = sampling.mutual_nearest_neighbours(d0, d1, ratio=False, near=near)
     losses = torch.as_tensor(
         match_reward.match_losses(
             pair, k0[mnn.idx0].numpy(), k1[mnn.idx1].numpy(), PENALTY
@@ -310,7 +312,7 @@ def _marginals(pair, d0, d1, k0, k1):
     )
     threshold = math.sqrt(GT_INLIER_THRESHOLD_SQ)
     return match_reward.marginal_losses(
-        pair, (d0, d1), (k0, k1), mnn, losses, PENALTY, threshold
+        pair, (d0, d1), (k0, k1), mnn, losses, PENALTY, threshold, near
     )
 
 
@@ -336,6 +338,9 @@ def test_marginal_losses_equal_the_loss_recomputed_without_each_point():
         i1 = torch.randint(0, 6, (n1,), generator=g)
         d0, d1, k0, k1 = base0[i0], base1[i1], pix0[i0], pix1[i1]
         marg = _marginals(pair, d0, d1, k0, k1)
+        shared = _marginals(pair, d0, d1, k0, k1, shared=True)
+        for side in (0, 1):
+            assert torch.equal(shared[side], marg[side])
         full = _summed_loss(pair, d0, d1, k0, k1)
         for side, n in enumerate((n0, n1)):
             for j in range(n):
