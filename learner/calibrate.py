@@ -83,7 +83,8 @@ def level_shift(model: XFeat, outputs: list, target: float, hi: float = 8.0) -> 
     (bisection: the count grows with the shift); 0 when it does already.
     ``outputs``: ``(score, (H, W))`` per image."""
     lo = 0.0
-    if mean_count(model, outputs, lo) >= target:
+    unshifted = mean_count(model, outputs, lo)
+    if unshifted >= target:
         return 0.0
     reach = mean_count(model, outputs, hi)
     if reach < target:
@@ -91,7 +92,7 @@ def level_shift(model: XFeat, outputs: list, target: float, hi: float = 8.0) -> 
         # the threshold is the cell softmax's doing, which this lever cannot move.
         raise ValueError(
             f"calibrate: the target count {target:.0f} is beyond what shifts up to "
-            f"{hi} reach ({mean_count(model, outputs, lo):.0f} candidates per "
+            f"{hi} reach ({unshifted:.0f} candidates per "
             f"image unshifted, {reach:.0f} at {hi}): with the reliability "
             "saturated, the cell softmax (the key-point head) limits the count; "
             "use the weights uncalibrated"
