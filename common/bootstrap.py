@@ -5,6 +5,11 @@ Resampling the pairs (with replacement) keeps each pair's two errors together, s
 the difference's interval reflects what the pairs share (a hard pair is hard for
 both methods). Percentile intervals; the resampled indices come from one seeded
 generator, so an interval is reproducible.
+
+A method may be several networks trained by one recipe (training seeds), each
+under several RANSAC seeds: :func:`network_distribution` resamples the networks
+as well as the pairs, so the interval is one about the recipe, not about the
+networks that happened to come out of it.
 """
 
 from __future__ import annotations
@@ -72,6 +77,58 @@ def bootstrap_distribution(
     return bootstrap_statistic(np.concatenate([a2, b2], axis=1), diff, resamples, seed)
 
 
+def network_distribution(
+    a: np.ndarray,
+    b: np.ndarray,
+    networks_a: Sequence[str],
+    networks_b: Sequence[str],
+    statistic: Callable[[np.ndarray], float],
+    resamples: int = 10_000,
+    seed: int = 0,
+) -> np.ndarray:
+    """:func:`bootstrap_distribution` whose resamples draw, besides the ``n`` pairs,
+    each side's networks with replacement, ``(resamples,)``.
+
+    ``a`` ``(n, S_a)`` and ``b`` ``(n, S_b)``; ``networks_a`` ``(S_a,)`` and
+    ``networks_b`` ``(S_b,)`` name the network of every column (its RANSAC
+    seeds share the name). A side of G networks draws G of them, and a drawn
+    network brings all its columns. One network on both sides gives
+    :func:`bootstrap_distribution`'s distribution. With few networks the
+    spread between them is underestimated by about ``(G - 1) / G`` (the
+    bootstrap's variance of a mean of G), so two or three networks give a
+    lower bound on the recipe's uncertainty, not its size."""
+    a, b = (np.asarray(x, np.float64) for x in (a, b))
+    if a.ndim != 2 or b.ndim != 2 or len(a) != len(b) or not len(a):
+        raise ValueError(
+            f"paired samples of shapes (n, S) with one n needed, got "
+            f"{a.shape} and {b.shape}"
+        )
+    sides = []
+    for x, names in ((a, networks_a), (b, networks_b)):
+        if len(names) != x.shape[1]:
+            raise ValueError(
+                f"networks: one name per column needed, got {len(names)} names "
+                f"for {x.shape[1]} columns"
+            )
+        sides.append(
+            [np.flatnonzero(np.asarray(names) == g) for g in dict.fromkeys(names)]
+        )
+    if all(len(cols) == 1 for cols in sides):
+        return bootstrap_distribution(a, b, statistic, resamples, seed)
+    rng = np.random.default_rng(seed)
+    n = len(a)
+    out = np.empty(resamples)
+    for r in range(resamples):
+        idx = rng.integers(0, n, size=n)  # (n,)
+        value = []
+        for x, cols in zip((a, b), sides, strict=True):
+            drawn = rng.integers(0, len(cols), size=len(cols))
+            picked = np.concatenate([cols[g] for g in drawn])
+            value.append(statistic(x[np.ix_(idx, picked)].reshape(-1)))
+        out[r] = value[1] - value[0]
+    return out
+
+
 def paired_bootstrap(
     a: Sequence[float],
     b: Sequence[float],
@@ -79,20 +136,24 @@ def paired_bootstrap(
     resamples: int = 10_000,
     level: float = 0.95,
     seed: int = 0,
+    networks: tuple[Sequence[str], Sequence[str]] | None = None,
 ) -> dict[str, float]:
     """``{"a", "b", "diff", "lo", "hi"}``: the statistic of each, their difference
-    ``b - a`` and its percentile interval at ``level``."""
+    ``b - a`` and its percentile interval at ``level``. With ``networks`` (the
+    network of each column of ``a`` and of ``b``, see
+    :func:`network_distribution`), also ``networks_lo`` and ``networks_hi``:
+    the interval when the networks are resampled with the pairs."""
     dist = bootstrap_distribution(a, b, statistic, resamples, seed)
     lo, hi = percentile_interval(dist, level)
     sa = statistic(np.asarray(a, np.float64).reshape(-1))
     sb = statistic(np.asarray(b, np.float64).reshape(-1))
-    return {
-        "a": float(sa),
-        "b": float(sb),
-        "diff": float(sb - sa),
-        "lo": lo,
-        "hi": hi,
-    }
+    out = {"a": float(sa), "b": float(sb), "diff": float(sb - sa), "lo": lo, "hi": hi}
+    if networks is not None:
+        a2 = np.asarray(a, np.float64).reshape(len(a), -1)  # (n, S_a)
+        b2 = np.asarray(b, np.float64).reshape(len(b), -1)  # (n, S_b)
+        dist = network_distribution(a2, b2, *networks, statistic, resamples, seed)
+        out["networks_lo"], out["networks_hi"] = percentile_interval(dist, level)
+    return out
 
 
 def auc_differences(
@@ -101,11 +162,13 @@ def auc_differences(
     thresholds: Sequence[float] = AUC_THRESHOLDS,
     resamples: int = 10_000,
     seed: int = 0,
+    networks: tuple[Sequence[str], Sequence[str]] | None = None,
 ) -> dict[str, dict[str, float]]:
     """Paired bootstrap of the AUC difference ``b - a`` per form and threshold:
     keys ``auc@10`` (exact) and ``auc_yi@10`` (the paper's binned form), ...
     Errors ``(n,)``, or ``(n, S)`` for S seeds per pair (see
-    :func:`bootstrap_distribution`). Failures are 180 degrees
+    :func:`bootstrap_distribution`); ``networks`` names each column's network
+    (:func:`paired_bootstrap`). Failures are 180 degrees
     (:func:`common.metrics.clean_errors`)."""
     shape_a, shape_b = np.shape(errors_a), np.shape(errors_b)
     a = clean_errors(np.ravel(errors_a)).reshape(shape_a)
@@ -118,5 +181,7 @@ def auc_differences(
             def stat(e, fn=fn, T=T, key=key):
                 return fn(e, (T,))[key]
 
-            out[f"{name}@{key}"] = paired_bootstrap(a, b, stat, resamples, seed=seed)
+            out[f"{name}@{key}"] = paired_bootstrap(
+                a, b, stat, resamples, seed=seed, networks=networks
+            )
     return out

@@ -15,6 +15,13 @@ scene, and pooled over every pair (``all``), for the exact and the binned (Yi)
 AUC at 5/10/20 degrees: ``b - a`` and its 95 % percentile interval. Also the
 behaviour statistics of both (key points per image, matches, inlier ratios).
 Writes ``--output`` (JSON) and the markdown table beside it.
+
+Several networks on one side (their files name different weights, or, where
+they name none, the LABELs differ) are taken as networks of one recipe (training
+seeds), each under its RANSAC seeds: the table then adds a second interval
+that resamples the networks as well as the pairs
+(:func:`common.bootstrap.network_distribution`), the one a claim about the
+recipe needs; the first stays the interval of these particular networks.
 """
 
 from __future__ import annotations
@@ -53,6 +60,20 @@ class CompareConfig:
 
 def load_method(spec: str, default_file: str | None) -> tuple[str, dict]:
     """``[FILE:]LABEL`` to ``(label, {scene: [records]})``."""
+    label, method = _method(spec, default_file)
+    return label, method["pairs"]
+
+
+def network_of(method: dict, label: str) -> str:
+    """The network a method's results come from: its weights file where the
+    results name one (files evaluated under different labels stay one network),
+    else its label."""
+    weights = method.get("weights")
+    return f"{method.get('features', label)}:{weights}" if weights else label
+
+
+def _method(spec: str, default_file: str | None) -> tuple[str, dict]:
+    """``[FILE:]LABEL`` to ``(label, method)``, the method's entry of the file."""
     # Labels may hold colons themselves (``xfeat:main``): the file ends at .json.
     head, sep, tail = spec.partition(".json:")
     if sep:
@@ -65,7 +86,7 @@ def load_method(spec: str, default_file: str | None) -> tuple[str, dict]:
     methods = results["methods"]
     if label not in methods:
         raise ValueError(f"{path}: no method {label!r}; methods: {', '.join(methods)}")
-    return label, methods[label]["pairs"]
+    return label, methods[label]
 
 
 Runs = dict[str, list[dict]]
@@ -81,12 +102,23 @@ def compare(
     b: Runs | list[Runs],
     resamples: int = 10_000,
     seed: int = 0,
+    networks: tuple[list[str], list[str]] | None = None,
 ) -> dict:
     """Per scene and ``all``: AUC differences ``b - a`` with intervals and both
     methods' statistics. The pairs must be the same, in the same order. A list
     holds evaluations under several seeds; the AUC and the statistics are then
-    those of all the seeds' estimates together."""
+    those of all the seeds' estimates together. ``networks`` names the network
+    of each evaluation of a and of b; where a side has more than one, each
+    metric also gets ``networks_lo``/``networks_hi``."""
     a_runs, b_runs = (x if isinstance(x, list) else [x] for x in (a, b))
+    if networks is not None:
+        if [len(n) for n in networks] != [len(a_runs), len(b_runs)]:
+            raise ValueError(
+                f"networks: one name per evaluation needed, got "
+                f"{[len(n) for n in networks]} for {[len(a_runs), len(b_runs)]}"
+            )
+        if all(len(set(n)) == 1 for n in networks):
+            networks = None
     runs = a_runs + b_runs
     for run in runs[1:]:
         if list(run) != list(runs[0]):
@@ -103,8 +135,13 @@ def compare(
         out[name] = {
             "pairs": len(pairs),
             "seeds": [len(ra), len(rb)],
+            "networks": [len(set(n)) for n in networks] if networks else [1, 1],
             "auc": auc_differences(
-                _errors(ra), _errors(rb), resamples=resamples, seed=seed
+                _errors(ra),
+                _errors(rb),
+                resamples=resamples,
+                seed=seed,
+                networks=networks,
             ),
             "stats_a": scene_summary([r for rec in ra for r in rec])["stats"],
             "stats_b": scene_summary([r for rec in rb for r in rec])["stats"],
@@ -119,6 +156,8 @@ def markdown(result: dict, label_a: str, label_b: str) -> str:
         pooled = f", each pair under {s_a} seeds"
     elif s_a != s_b:
         pooled = f", each pair under {s_a} seeds for a and {s_b} for b"
+    g_a, g_b = next(iter(result.values())).get("networks", [1, 1])
+    by_networks = g_a > 1 or g_b > 1
     lines = [
         f"b = {label_b}, a = {label_a}; differences b - a with 95 % paired "
         f"bootstrap intervals over pairs{pooled}",
@@ -126,12 +165,21 @@ def markdown(result: dict, label_a: str, label_b: str) -> str:
         "| scene | pairs | metric | a | b | b - a | interval |",
         "|---|---|---|---|---|---|---|",
     ]
+    if by_networks:
+        lines[0] += (
+            f"; the last column resamples a's {g_a} and b's {g_b} networks too "
+            "(the recipe's interval; with a few networks a lower bound on it)"
+        )
+        lines[2] = lines[2][:-1] + " networks and pairs |"
+        lines[3] += "---|"
     for scene, r in result.items():
         for metric, d in r["auc"].items():
             lines.append(
                 f"| {scene} | {r['pairs']} | {metric} | {d['a']:.3f} | {d['b']:.3f} "
                 f"| {d['diff']:+.3f} | [{d['lo']:+.3f}, {d['hi']:+.3f}] |"
             )
+            if by_networks:
+                lines[-1] += f" [{d['networks_lo']:+.3f}, {d['networks_hi']:+.3f}] |"
     lines += [
         "",
         "| scene | method | key points | matches | inlier ratio | GT inlier ratio |",
@@ -147,8 +195,10 @@ def markdown(result: dict, label_a: str, label_b: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _runs(cfg: CompareConfig) -> tuple[list[Runs], list[Runs]]:
-    """Each method's evaluations, one per seed."""
+def _runs(
+    cfg: CompareConfig,
+) -> tuple[list[Runs], list[Runs], tuple[list[str], list[str]]]:
+    """Each method's evaluations, one per seed, and the label (network) of each."""
     if not cfg.a or not cfg.b:
         raise ValueError("a and b: both methods are needed (LABEL or FILE:LABEL)")
     if len(cfg.a) > 1 or len(cfg.b) > 1:
@@ -159,10 +209,10 @@ def _runs(cfg: CompareConfig) -> tuple[list[Runs], list[Runs]]:
                 f"--results (got --a {', '.join(cfg.a)}; "
                 f"--b {', '.join(cfg.b)})"
             )
-        return (
-            [load_method(s, None)[1] for s in cfg.a],
-            [load_method(s, None)[1] for s in cfg.b],
-        )
+        a = [_method(s, None) for s in cfg.a]
+        b = [_method(s, None) for s in cfg.b]
+        networks = tuple([network_of(m, label) for label, m in x] for x in (a, b))
+        return [m["pairs"] for _, m in a], [m["pairs"] for _, m in b], networks
     files = list(cfg.results) or [None]
     (a,), (b,) = cfg.a, cfg.b
     if len(files) > 1 and ".json:" in a + b:
@@ -170,16 +220,23 @@ def _runs(cfg: CompareConfig) -> tuple[list[Runs], list[Runs]]:
             "results: several files (seeds) compare methods by LABEL only, "
             f"not FILE:LABEL (got --a {a}, --b {b})"
         )
-    return [load_method(a, f)[1] for f in files], [load_method(b, f)[1] for f in files]
+    one = ([a] * len(files), [b] * len(files))
+    return (
+        [load_method(a, f)[1] for f in files],
+        [load_method(b, f)[1] for f in files],
+        one,
+    )
 
 
 def main(cfg: CompareConfig) -> Path:
     """Run ``rfp compare``; returns the JSON path (the table beside it)."""
-    a, b = _runs(cfg)
-    result = compare(a, b, cfg.resamples, cfg.seed)
+    a, b, networks = _runs(cfg)
+    result = compare(a, b, cfg.resamples, cfg.seed, networks)
     out = Path(cfg.output)
     out.parent.mkdir(parents=True, exist_ok=True)
-    label_a, label_b = cfg.a[0], cfg.b[0]
+    label_a, label_b = (", ".join(dict.fromkeys(n)) for n in networks)
+    if not any(len(set(n)) > 1 for n in networks):
+        label_a, label_b = cfg.a[0], cfg.b[0]
     out.write_text(json.dumps({"a": label_a, "b": label_b, "scenes": result}, indent=1))
     table = markdown(result, label_a, label_b)
     out.with_suffix(".md").write_text(table)

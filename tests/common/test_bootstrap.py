@@ -11,6 +11,7 @@ from common.bootstrap import (
     auc_differences,
     bootstrap_distribution,
     bootstrap_statistic,
+    network_distribution,
     paired_bootstrap,
     percentile_interval,
 )
@@ -129,3 +130,35 @@ def test_repeated_measurements_resample_with_their_pair():
         seed=4,
     )
     assert copies == pytest.approx(single)
+
+
+def test_networks_are_resampled_with_the_pairs():
+    """b is two networks x and y (one seed each) on two pairs, b = [[0, 0], [0, 2]]
+    by (pair, network); a is 0. Worked by hand over the pair multisets {0, 0},
+    {0, 1}, {1, 1} (1/4, 1/2, 1/4) and the network draws xx, xy or yx, yy (1/4,
+    1/2, 1/4): the mean takes 0 with 1/4 + 1/2 * 1/4 + 1/4 * 1/4 = 7/16, 0.5 with
+    1/2 * 1/2, 1 with 1/2 * 1/4 + 1/4 * 1/2 and 2 with 1/4 * 1/4. The pairs alone
+    (both networks always) would give 0, 0.5 and 1 only."""
+    a = np.zeros((2, 1))
+    b = np.array([[0.0, 0.0], [0.0, 2.0]])
+    dist = network_distribution(
+        a, b, ["p"], ["x", "y"], np.mean, resamples=40_000, seed=2
+    )
+    assert set(np.round(dist, 6)) == {0.0, 0.5, 1.0, 2.0}
+    for value, p in ((0.0, 7 / 16), (0.5, 1 / 4), (1.0, 1 / 4), (2.0, 1 / 16)):
+        freq = np.mean(np.isclose(dist, value))
+        assert abs(freq - p) < 4 * np.sqrt(p * (1 - p) / len(dist))
+    # A network's seeds come together: x under two seeds [0, 0] per pair is x.
+    b3 = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 2.0]])
+    dist3 = network_distribution(
+        a, b3, ["p"], ["x", "x", "y"], np.mean, resamples=40_000, seed=2
+    )
+    # xx (1/4) is 0, and yy (1/4) is b's y column; xy is now 1/3 of y's values.
+    assert set(np.round(dist3, 6)) == {0.0, round(1 / 3, 6), round(2 / 3, 6), 1.0, 2.0}
+    # One network a side is the pair bootstrap, draw for draw.
+    np.testing.assert_array_equal(
+        network_distribution(a, b, ["p"], ["x", "x"], np.mean, 300, 5),
+        bootstrap_distribution(a, b, np.mean, 300, 5),
+    )
+    with pytest.raises(ValueError, match="one name per column"):
+        network_distribution(a, b, ["p"], ["x"], np.mean)

@@ -166,3 +166,53 @@ def test_separately_evaluated_methods_pool_their_seeds(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["compare", *flags, "--results", str(tmp_path / "a0.json")])
     assert "no --results" in capsys.readouterr().err
+
+
+def test_several_networks_get_an_interval_over_networks_and_pairs(tmp_path):
+    """--b of two networks (labels x and y), each under two RANSAC seeds, against
+    one reference a: every pair's error is 5 under a, 1 under x and 180 under
+    y. The pairs are alike, so resampling them alone leaves b - a (x and y
+    pooled) a point. Resampling the networks too draws xx, xy or yx, yy with
+    1/4, 1/2, 1/4, so the 95 % interval runs from yy's difference to xx's."""
+    from learner.cli import main
+
+    names = ["p", "q", "r"]
+    flags = []
+    for tag, label, error, seeds in (("a", "pre", 5.0, 2), ("b", "x", 1.0, 2)) + (
+        ("b", "y", 180.0, 2),
+    ):
+        for seed in range(seeds):
+            path = tmp_path / f"{label}{seed}.json"
+            methods = {label: {"pairs": {"s": _records([error] * 3, names)}}}
+            path.write_text(json.dumps({"methods": methods}))
+            flags += [f"--{tag}", f"{path}:{label}"]
+    out = tmp_path / "c.json"
+    main(["compare", *flags, "--resamples", "400", "--output", str(out)])
+    saved = json.loads(out.read_text())
+    d = saved["scenes"]["all"]["auc"]["auc@10"]
+    ref = auc_exact([5.0] * 6, (10,))["10"]
+    xy = auc_exact([1.0] * 6 + [180.0] * 6, (10,))["10"] - ref
+    xx, yy = auc_exact([1.0] * 12, (10,))["10"] - ref, -ref
+    assert d["diff"] == pytest.approx(xy)
+    assert (d["lo"], d["hi"]) == pytest.approx((xy, xy))
+    assert (d["networks_lo"], d["networks_hi"]) == pytest.approx((yy, xx))
+    assert saved["scenes"]["all"]["networks"] == [1, 2]
+    assert saved["b"] == "x, y"
+    table = out.with_suffix(".md").read_text()
+    assert "a's 1 and b's 2 networks" in table
+    assert f"[{yy:+.3f}, {xx:+.3f}] |" in table
+    # Evaluations under one label stay one network: no second interval.
+    main(["compare", *flags[:6], "--resamples", "50", "--output", str(out)])
+    saved = json.loads(out.read_text())["scenes"]["all"]
+    assert "networks_lo" not in saved["auc"]["auc@10"] and saved["networks"] == [1, 1]
+
+
+def test_a_network_is_its_weights_file_where_the_results_name_one():
+    """K8's files labelled differently under two seeds are one network; two
+    networks labelled alike are two; without weights the label decides."""
+    from learner.eval.compare import network_of
+
+    k8 = {"features": "xfeat", "weights": "w/K8.pt"}
+    assert network_of(k8, "xfeat:K8_cal") == network_of(k8, "K8") == "xfeat:w/K8.pt"
+    assert network_of({**k8, "weights": "w/K8s1.pt"}, "K8") != network_of(k8, "K8")
+    assert network_of({"features": "xfeat", "weights": None}, "pre") == "pre"
