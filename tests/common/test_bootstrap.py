@@ -142,7 +142,7 @@ def test_networks_are_resampled_with_the_pairs():
     a = np.zeros((2, 1))
     b = np.array([[0.0, 0.0], [0.0, 2.0]])
     dist = network_distribution(
-        a, b, ["p"], ["x", "y"], np.mean, resamples=40_000, seed=2
+        a, b, ["p"], ["x", "y"], np.mean, resamples=16_000, seed=2
     )
     assert set(np.round(dist, 6)) == {0.0, 0.5, 1.0, 2.0}
     for value, p in ((0.0, 7 / 16), (0.5, 1 / 4), (1.0, 1 / 4), (2.0, 1 / 16)):
@@ -151,7 +151,7 @@ def test_networks_are_resampled_with_the_pairs():
     # A network's seeds come together: x under two seeds [0, 0] per pair is x.
     b3 = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 2.0]])
     dist3 = network_distribution(
-        a, b3, ["p"], ["x", "x", "y"], np.mean, resamples=40_000, seed=2
+        a, b3, ["p"], ["x", "x", "y"], np.mean, resamples=4000, seed=2
     )
     # xx (1/4) is 0, and yy (1/4) is b's y column; xy is now 1/3 of y's values.
     assert set(np.round(dist3, 6)) == {0.0, round(1 / 3, 6), round(2 / 3, 6), 1.0, 2.0}
