@@ -198,7 +198,8 @@ def markdown(result: dict, label_a: str, label_b: str) -> str:
 def _runs(
     cfg: CompareConfig,
 ) -> tuple[list[Runs], list[Runs], tuple[list[str], list[str]]]:
-    """Each method's evaluations, one per seed, and the label (network) of each."""
+    """Each method's evaluations, one per seed, and the network of each
+    (:func:`network_of`)."""
     if not cfg.a or not cfg.b:
         raise ValueError("a and b: both methods are needed (LABEL or FILE:LABEL)")
     if len(cfg.a) > 1 or len(cfg.b) > 1:
