@@ -94,9 +94,9 @@ def network_distribution(
     seeds share the name). A side of G networks draws G of them, and a drawn
     network brings all its columns. One network on both sides gives
     :func:`bootstrap_distribution`'s distribution. With few networks the
-    spread between them is underestimated by about ``(G - 1) / G`` (the
-    bootstrap's variance of a mean of G), so two or three networks give a
-    lower bound on the recipe's uncertainty, not its size."""
+    bootstrap keeps only ``(G - 1) / G`` of the variance between them (its
+    variance of a mean of G draws), so two or three networks give a lower
+    bound on the recipe's uncertainty, not its size."""
     a, b = (np.asarray(x, np.float64) for x in (a, b))
     if a.ndim != 2 or b.ndim != 2 or len(a) != len(b) or not len(a):
         raise ValueError(
