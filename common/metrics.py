@@ -50,7 +50,11 @@ STAT_KEYS = ("keypoints", "matches", "inlier_ratio", "gt_inlier_ratio")
 def clean_errors(errors: Iterable[float]) -> np.ndarray:
     """Errors as float64 ``(n,)`` with non-finite values (a failure that slipped
     through as NaN or inf) replaced by :data:`FAILURE_ERROR_DEG`."""
-    e = np.asarray(list(errors), dtype=np.float64).reshape(-1)
+    # An array or a list goes to numpy as it is: list() of an array boxes every
+    # element, three quarters of a bootstrap resample's time.
+    if not isinstance(errors, np.ndarray | list | tuple):
+        errors = list(errors)
+    e = np.asarray(errors, dtype=np.float64).reshape(-1)
     return np.where(np.isfinite(e), e, FAILURE_ERROR_DEG)
 
 

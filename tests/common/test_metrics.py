@@ -10,6 +10,7 @@ from common.metrics import (
     FAILURE_ERROR_DEG,
     auc_exact,
     auc_yi,
+    clean_errors,
     cumulative_curve,
     estimate_error,
     gt_inlier_mask,
@@ -20,6 +21,15 @@ from common.metrics import (
 from common.types import EstimateResult, Pair
 
 ERRORS = [1.0, 3.0, 7.0, 12.0, 180.0]
+
+
+def test_clean_errors_reads_every_iterable_alike():
+    # An array is converted without list() (the bootstrap's fast path); a
+    # generator, a list, a tuple and a 2-D array must still give the same errors.
+    expected = [1.0, 180.0, 180.0, 3.0]
+    raw = [1.0, float("nan"), float("inf"), 3.0]
+    for errors in (raw, tuple(raw), (x for x in raw), np.array(raw).reshape(2, 2)):
+        assert clean_errors(errors).tolist() == expected
 
 
 def test_auc_yi_hand_example():
