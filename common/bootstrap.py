@@ -10,6 +10,13 @@ A method may be several networks trained by one recipe (training seeds), each
 under several RANSAC seeds: :func:`network_distribution` resamples the networks
 as well as the pairs, so the interval is one about the recipe, not about the
 networks that happened to come out of it.
+
+Pairs that share an image are not independent: a network that finds better key
+points in one image changes every pair the image is in (336 held-out pairs of
+issue 15 come from 63 images). :func:`image_rows` resamples the images instead,
+within each scene, and a pair enters as often as the product of its two images'
+draws (the vertex bootstrap of dyadic data: Snijders and Borgatti 1999); its
+intervals are the ones to trust where pairs are built from a few images.
 """
 
 from __future__ import annotations
@@ -77,6 +84,47 @@ def bootstrap_distribution(
     return bootstrap_statistic(np.concatenate([a2, b2], axis=1), diff, resamples, seed)
 
 
+Rows = Callable[[np.random.Generator], np.ndarray]
+
+
+def image_rows(
+    images0: Sequence[str], images1: Sequence[str], scenes: Sequence[str]
+) -> Rows:
+    """A sampler of resampled pair rows: each scene's images drawn with
+    replacement (as many as it has), and pair ``p`` repeated ``m[images0[p]] *
+    m[images1[p]]`` times for ``m`` the draws of each image, ``(n_resampled,)``
+    indices into the ``n`` pairs. An image is one per scene: two scenes may use
+    the same file names. A draw that holds no pair is drawn again (it says
+    nothing about a difference; with a few images per scene it is common)."""
+    if not len(images0) == len(images1) == len(scenes) or not len(scenes):
+        raise ValueError(
+            f"image_rows: one image pair and scene per pair needed, got "
+            f"{len(images0)}, {len(images1)} and {len(scenes)}"
+        )
+    keys: dict[tuple[str, str], int] = {}
+    i0, i1 = (
+        np.array([keys.setdefault(k, len(keys)) for k in zip(scenes, x, strict=True)])
+        for x in (images0, images1)
+    )
+    strata = [
+        np.array([k for (s, _), k in keys.items() if s == scene])
+        for scene in dict.fromkeys(scenes)
+    ]
+    rows = np.arange(len(scenes))
+
+    def draw(rng: np.random.Generator) -> np.ndarray:
+        while True:
+            m = np.zeros(len(keys), dtype=np.int64)
+            for members in strata:
+                picked = rng.integers(0, len(members), size=len(members))
+                m[members] = np.bincount(picked, minlength=len(members))
+            idx = np.repeat(rows, m[i0] * m[i1])
+            if len(idx):
+                return idx
+
+    return draw
+
+
 def network_distribution(
     a: np.ndarray,
     b: np.ndarray,
@@ -85,9 +133,11 @@ def network_distribution(
     statistic: Callable[[np.ndarray], float],
     resamples: int = 10_000,
     seed: int = 0,
+    rows: Rows | None = None,
 ) -> np.ndarray:
-    """:func:`bootstrap_distribution` whose resamples draw, besides the ``n`` pairs,
-    each side's networks with replacement, ``(resamples,)``.
+    """:func:`bootstrap_distribution` whose resamples draw, besides the ``n`` pairs
+    (or the rows ``rows(rng)`` gives, :func:`image_rows`), each side's networks
+    with replacement, ``(resamples,)``.
 
     ``a`` ``(n, S_a)`` and ``b`` ``(n, S_b)``; ``networks_a`` ``(S_a,)`` and
     ``networks_b`` ``(S_b,)`` name the network of every column (its RANSAC
@@ -113,17 +163,21 @@ def network_distribution(
         sides.append(
             [np.flatnonzero(np.asarray(names) == g) for g in dict.fromkeys(names)]
         )
-    if all(len(cols) == 1 for cols in sides):
+    single = all(len(cols) == 1 for cols in sides)
+    if single and rows is None:
         return bootstrap_distribution(a, b, statistic, resamples, seed)
     rng = np.random.default_rng(seed)
     n = len(a)
     out = np.empty(resamples)
     for r in range(resamples):
-        idx = rng.integers(0, n, size=n)  # (n,)
+        idx = rng.integers(0, n, size=n) if rows is None else rows(rng)  # (n',)
         value = []
         for x, cols in zip((a, b), sides, strict=True):
-            drawn = rng.integers(0, len(cols), size=len(cols))
-            picked = np.concatenate([cols[g] for g in drawn])
+            if single:
+                picked = np.arange(x.shape[1])
+            else:
+                drawn = rng.integers(0, len(cols), size=len(cols))
+                picked = np.concatenate([cols[g] for g in drawn])
             value.append(statistic(x[np.ix_(idx, picked)].reshape(-1)))
         out[r] = value[1] - value[0]
     return out
@@ -137,12 +191,15 @@ def paired_bootstrap(
     level: float = 0.95,
     seed: int = 0,
     networks: tuple[Sequence[str], Sequence[str]] | None = None,
+    images: Rows | None = None,
 ) -> dict[str, float]:
     """``{"a", "b", "diff", "lo", "hi"}``: the statistic of each, their difference
     ``b - a`` and its percentile interval at ``level``. With ``networks`` (the
     network of each column of ``a`` and of ``b``, see
     :func:`network_distribution`), also ``networks_lo`` and ``networks_hi``:
-    the interval when the networks are resampled with the pairs."""
+    the interval when the networks are resampled with the pairs. With
+    ``images`` (:func:`image_rows`), also ``images_lo``/``images_hi``, the
+    interval over images, and with both, ``networks_images_lo``/``_hi``."""
     dist = bootstrap_distribution(a, b, statistic, resamples, seed)
     lo, hi = percentile_interval(dist, level)
     sa = statistic(np.asarray(a, np.float64).reshape(-1))
@@ -153,6 +210,17 @@ def paired_bootstrap(
         b2 = np.asarray(b, np.float64).reshape(len(b), -1)  # (n, S_b)
         dist = network_distribution(a2, b2, *networks, statistic, resamples, seed)
         out["networks_lo"], out["networks_hi"] = percentile_interval(dist, level)
+    if images is not None:
+        a2 = np.asarray(a, np.float64).reshape(len(a), -1)  # (n, S_a)
+        b2 = np.asarray(b, np.float64).reshape(len(b), -1)  # (n, S_b)
+        for key, names in (("images", None), ("networks_images", networks)):
+            if key == "networks_images" and names is None:
+                continue
+            names = names or (["a"] * a2.shape[1], ["b"] * b2.shape[1])
+            dist = network_distribution(
+                a2, b2, *names, statistic, resamples, seed, rows=images
+            )
+            out[f"{key}_lo"], out[f"{key}_hi"] = percentile_interval(dist, level)
     return out
 
 
@@ -163,13 +231,14 @@ def auc_differences(
     resamples: int = 10_000,
     seed: int = 0,
     networks: tuple[Sequence[str], Sequence[str]] | None = None,
+    images: Rows | None = None,
 ) -> dict[str, dict[str, float]]:
     """Paired bootstrap of the AUC difference ``b - a`` per form and threshold:
     keys ``auc@10`` (exact) and ``auc_yi@10`` (the paper's binned form), ...
     Errors ``(n,)``, or ``(n, S)`` for S seeds per pair (see
     :func:`bootstrap_distribution`); ``networks`` names each column's network
-    (:func:`paired_bootstrap`). Failures are 180 degrees
-    (:func:`common.metrics.clean_errors`)."""
+    and ``images`` resamples images (:func:`paired_bootstrap`). Failures are 180
+    degrees (:func:`common.metrics.clean_errors`)."""
     shape_a, shape_b = np.shape(errors_a), np.shape(errors_b)
     a = clean_errors(np.ravel(errors_a)).reshape(shape_a)
     b = clean_errors(np.ravel(errors_b)).reshape(shape_b)
@@ -182,6 +251,6 @@ def auc_differences(
                 return fn(e, (T,))[key]
 
             out[f"{name}@{key}"] = paired_bootstrap(
-                a, b, stat, resamples, seed=seed, networks=networks
+                a, b, stat, resamples, seed=seed, networks=networks, images=images
             )
     return out

@@ -233,9 +233,13 @@ class PairEvaluator:
 
     def evaluate(self, d: int, i: int, index: int) -> dict[str, dict]:
         """Records of one pair, per method label."""
-        pair = self.datasets[d][1][i]
+        ds = self.datasets[d][1]
+        pair = ds[i]
+        # The pair's two images, for rfp compare's interval over images (pairs
+        # sharing an image are not independent); the readers all name them.
+        images = list(ds.pair_images(i)) if hasattr(ds, "pair_images") else None
         with torch.no_grad():
-            return {
+            out = {
                 m.label: json_record(
                     evaluate_pair(
                         pair, m, self.est_cfg, pair_rng(self.seed, index), self.ngransac
@@ -243,6 +247,10 @@ class PairEvaluator:
                 )
                 for m in self.methods
             }
+        if images is not None:
+            for record in out.values():
+                record["images"] = images
+        return out
 
 
 class _Unreadable:

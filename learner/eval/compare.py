@@ -22,6 +22,12 @@ seeds), each under its RANSAC seeds: the table then adds a second interval
 that resamples the networks as well as the pairs
 (:func:`common.bootstrap.network_distribution`), the one a claim about the
 recipe needs; the first stays the interval of these particular networks.
+
+Where the pairs' images are known (``images`` in the results, or pair names of
+the readers' ``STEM0-STEM1`` form), every metric also gets an interval over
+images (:func:`common.bootstrap.image_rows`): pairs that share an image move
+together, and an interval over pairs alone is too narrow when a few images make
+many pairs.
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from common import flags
-from common.bootstrap import auc_differences
+from common.bootstrap import auc_differences, image_rows
 from common.metrics import scene_summary
 
 
@@ -97,6 +103,24 @@ def _errors(runs: list[list[dict]]) -> np.ndarray:
     return np.array([[r["error"] for r in records] for records in runs]).T
 
 
+def pair_images(records: list[dict]) -> tuple[list[str], list[str]] | None:
+    """The two images of every record: its ``images`` entry (``rfp eval`` writes
+    it), else its name split at its one ``-`` (the readers name a pair
+    ``STEM0-STEM1``: results written before ``images`` existed); None when a
+    record has neither."""
+    out0, out1 = [], []
+    for r in records:
+        images = r.get("images")
+        if images is None:
+            parts = str(r.get("name", "")).split("-")
+            if len(parts) != 2 or not all(parts):
+                return None
+            images = parts
+        out0.append(images[0])
+        out1.append(images[1])
+    return out0, out1
+
+
 def compare(
     a: Runs | list[Runs],
     b: Runs | list[Runs],
@@ -132,16 +156,25 @@ def compare(
         if any([r.get("name") for r in rec] != pairs for rec in recs[1:]):
             raise ValueError(f"{name}: the two methods saw different pairs")
         ra, rb = recs[: len(a_runs)], recs[len(a_runs) :]
+        images = pair_images(recs[0])
+        rows, n_images = None, None
+        if images is not None:
+            scene_of = [r.get("scene", name) for r in recs[0]]
+            rows = image_rows(*images, scene_of)
+            keys = (zip(scene_of, side, strict=True) for side in images)
+            n_images = len({key for side in keys for key in side})
         out[name] = {
             "pairs": len(pairs),
             "seeds": [len(ra), len(rb)],
             "networks": [len(set(n)) for n in networks] if networks else [1, 1],
+            "images": n_images,
             "auc": auc_differences(
                 _errors(ra),
                 _errors(rb),
                 resamples=resamples,
                 seed=seed,
                 networks=networks,
+                images=rows,
             ),
             "stats_a": scene_summary([r for rec in ra for r in rec])["stats"],
             "stats_b": scene_summary([r for rec in rb for r in rec])["stats"],
@@ -156,30 +189,49 @@ def markdown(result: dict, label_a: str, label_b: str) -> str:
         pooled = f", each pair under {s_a} seeds"
     elif s_a != s_b:
         pooled = f", each pair under {s_a} seeds for a and {s_b} for b"
-    g_a, g_b = next(iter(result.values())).get("networks", [1, 1])
-    by_networks = g_a > 1 or g_b > 1
+    first = next(iter(result.values()))
+    g_a, g_b = first.get("networks", [1, 1])
+    # The intervals every metric has, in the order of the columns.
+    columns = [
+        (key, head)
+        for key, head in (
+            ("", "pairs"),
+            ("networks_", "networks and pairs"),
+            ("images_", "images"),
+            ("networks_images_", "networks and images"),
+        )
+        if f"{key}lo" in next(iter(first["auc"].values()))
+    ]
     lines = [
         f"b = {label_b}, a = {label_a}; differences b - a with 95 % paired "
         f"bootstrap intervals over pairs{pooled}",
         "",
-        "| scene | pairs | metric | a | b | b - a | interval |",
-        "|---|---|---|---|---|---|---|",
+        "| scene | pairs | metric | a | b | b - a | "
+        + " | ".join(head for _, head in columns)
+        + " |",
+        "|---|---|---|---|---|---|" + "---|" * len(columns),
     ]
-    if by_networks:
+    if g_a > 1 or g_b > 1:
         lines[0] += (
-            f"; the last column resamples a's {g_a} and b's {g_b} networks too "
+            f"; the networks columns resample a's {g_a} and b's {g_b} networks too "
             "(the recipe's interval; with a few networks a lower bound on it)"
         )
-        lines[2] = lines[2][:-1] + " networks and pairs |"
-        lines[3] += "---|"
+    if any(key.endswith("images_") for key, _ in columns):
+        lines[0] += (
+            "; the images columns resample each scene's images, a pair as often as "
+            "both its images are drawn (pairs sharing an image are not independent)"
+        )
     for scene, r in result.items():
         for metric, d in r["auc"].items():
             lines.append(
                 f"| {scene} | {r['pairs']} | {metric} | {d['a']:.3f} | {d['b']:.3f} "
-                f"| {d['diff']:+.3f} | [{d['lo']:+.3f}, {d['hi']:+.3f}] |"
+                f"| {d['diff']:+.3f} | "
+                + " | ".join(
+                    f"[{d[key + 'lo']:+.3f}, {d[key + 'hi']:+.3f}]"
+                    for key, _ in columns
+                )
+                + " |"
             )
-            if by_networks:
-                lines[-1] += f" [{d['networks_lo']:+.3f}, {d['networks_hi']:+.3f}] |"
     lines += [
         "",
         "| scene | method | key points | matches | inlier ratio | GT inlier ratio |",

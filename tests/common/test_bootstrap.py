@@ -11,6 +11,7 @@ from common.bootstrap import (
     auc_differences,
     bootstrap_distribution,
     bootstrap_statistic,
+    image_rows,
     network_distribution,
     paired_bootstrap,
     percentile_interval,
@@ -162,3 +163,63 @@ def test_networks_are_resampled_with_the_pairs():
     )
     with pytest.raises(ValueError, match="one name per column"):
         network_distribution(a, b, ["p"], ["x"], np.mean)
+
+
+def test_images_are_drawn_and_each_pair_follows_both_its_images():
+    """One scene, images A, B, C, pairs AB, AC, BC. Three draws with replacement
+    are 27 equally likely sequences; pair XY then appears m_X * m_Y times, and
+    the three sequences of one image alone hold no pair and are drawn again.
+    Enumerated over the 24 others, against the sampler's frequencies."""
+    draw = image_rows(["A", "A", "B"], ["B", "C", "C"], ["s"] * 3)
+    want = {}
+    for seq in itertools.product(range(3), repeat=3):
+        m = np.bincount(seq, minlength=3)
+        counts = (m[0] * m[1], m[0] * m[2], m[1] * m[2])
+        if sum(counts):
+            want[counts] = want.get(counts, 0) + 1 / 24
+    rng = np.random.default_rng(3)
+    draws = 24_000
+    seen = {}
+    for _ in range(draws):
+        counts = tuple(np.bincount(draw(rng), minlength=3))
+        seen[counts] = seen.get(counts, 0) + 1
+    assert set(seen) == set(want)
+    for counts, p in want.items():
+        assert abs(seen[counts] / draws - p) < 4 * np.sqrt(p * (1 - p) / draws)
+
+
+def test_an_image_is_one_of_its_scene():
+    """Two scenes whose files share the names A and B: each draws its own two
+    images, so each scene's pair appears once with probability 1/2 (one A and
+    one B drawn), independently. Taken as one scene the two pairs would always
+    appear together."""
+    draw = image_rows(["A", "A"], ["B", "B"], ["s1", "s2"])
+    rng = np.random.default_rng(4)
+    counts = np.array([np.bincount(draw(rng), minlength=2) for _ in range(8000)])
+    assert set(np.unique(counts)) == {0, 1}
+    # Neither appears in 1/4 of the draws, which are drawn again: 1/3 each.
+    for outcome in ((1, 0), (0, 1), (1, 1)):
+        freq = np.mean((counts == outcome).all(axis=1))
+        assert abs(freq - 1 / 3) < 4 * np.sqrt(2 / 9 / len(counts))
+    with pytest.raises(ValueError, match="one image pair and scene per pair"):
+        image_rows(["A"], ["B", "C"], ["s"])
+
+
+def test_the_interval_over_images_widens_where_pairs_share_an_image():
+    """Images A, B, C: b is better than a by 1 on the two pairs of image A (AB,
+    AC) and worse by 2 on BC, under the mean. Over pairs the mean difference
+    is 0 at the point estimate. Over images the resample keeps A's pairs out
+    whenever A is not drawn (6 of the 24 non-empty sequences: BC alone, -2)
+    and keeps BC out whenever B or C is missing with A drawn (12 of 24: +1):
+    the 95 % interval runs from -2 to +1 exactly."""
+    a = np.zeros(3)
+    b = np.array([1.0, 1.0, -2.0])
+    rows = image_rows(["A", "A", "B"], ["B", "C", "C"], ["s"] * 3)
+    r = paired_bootstrap(a, b, np.mean, resamples=4000, seed=5, images=rows)
+    assert r["diff"] == 0.0
+    assert (r["images_lo"], r["images_hi"]) == (-2.0, 1.0)
+    dist = network_distribution(
+        a[:, None], b[:, None], ["a"], ["b"], np.mean, 4000, 5, rows=rows
+    )
+    assert np.mean(dist == -2.0) == pytest.approx(6 / 24, abs=0.03)
+    assert np.mean(dist == 1.0) == pytest.approx(12 / 24, abs=0.03)

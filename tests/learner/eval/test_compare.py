@@ -216,3 +216,51 @@ def test_a_network_is_its_weights_file_where_the_results_name_one():
     assert network_of(k8, "xfeat:K8_cal") == network_of(k8, "K8") == "xfeat:w/K8.pt"
     assert network_of({**k8, "weights": "w/K8s1.pt"}, "K8") != network_of(k8, "K8")
     assert network_of({"features": "xfeat", "weights": None}, "pre") == "pre"
+
+
+def test_pairs_sharing_an_image_get_an_interval_over_images(tmp_path):
+    """Images A, B, C of one scene, pairs A-B, A-C, B-C: a's error is 5 on all,
+    b's 1 on A's two pairs and 180 on B-C. Over images (see
+    tests/common/test_bootstrap.py) a resample without A (1/4 of them) draws
+    B and C as 2 + 1 and holds B-C twice, b - a = -AUC(5, 5); one with A and
+    without B or C (1/2) holds one of A's pairs twice, AUC(1, 1) - AUC(5, 5):
+    the interval runs between the two exactly. (The trapezoid AUC depends on
+    how many errors tie, so the counts matter.) The
+    images come from the names, or from a record's ``images`` where it has them
+    (they win over its name)."""
+    from learner.eval.compare import pair_images
+
+    names = ["A-B", "A-C", "B-C"]
+    a = {"s": _records([5.0] * 3, names)}
+    b = {"s": _records([1.0, 1.0, 180.0], names)}
+    out = compare(a, b, resamples=2000)
+    d = out["all"]["auc"]["auc@10"]
+    auc5, auc1 = (auc_exact([e, e], (10,))["10"] for e in (5.0, 1.0))
+    assert (d["images_lo"], d["images_hi"]) == pytest.approx((-auc5, auc1 - auc5))
+    assert out["all"]["images"] == 3
+    # Records naming their images: the same pairs under other names.
+    images = (["A", "B"], ["A", "C"], ["B", "C"])
+    for side in (a, b):
+        for k, (r, pair) in enumerate(zip(side["s"], images, strict=True)):
+            r["name"], r["images"] = f"p{k}-x-y", pair
+    again = compare(a, b, resamples=2000)["all"]["auc"]["auc@10"]
+    assert (again["images_lo"], again["images_hi"]) == (d["images_lo"], d["images_hi"])
+    # Names not of the STEM0-STEM1 form and no images: no interval over images.
+    assert pair_images(_records([1.0], ["p"])) is None
+    assert pair_images(_records([1.0], ["a-b-c"])) is None
+    plain = compare({"s": _records([5.0], ["p"])}, {"s": _records([1.0], ["p"])}, 50)
+    assert "images_lo" not in plain["all"]["auc"]["auc@10"]
+    assert plain["all"]["images"] is None
+
+
+def test_the_table_gives_each_interval_a_column(tmp_path):
+    from learner.eval.compare import markdown
+
+    names = ["A-B", "A-C", "B-C"]
+    a = {"s": _records([5.0] * 3, names)}
+    b = {"s": _records([1.0, 1.0, 180.0], names)}
+    table = markdown(compare(a, b, resamples=200), "pre", "new")
+    assert "| b - a | pairs | images |" in table
+    assert "pairs sharing an image are not independent" in table
+    row = next(line for line in table.splitlines() if "| all | 3 | auc@10 |" in line)
+    assert row.count("[") == 2

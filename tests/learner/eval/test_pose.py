@@ -159,6 +159,11 @@ def test_eval_rootsift_end_to_end(tmp_path):
     assert results["mean"]["indoor"]["scenes"] == 1
     assert results["mean"]["all"]["pairs"] == 4
     assert [len(v) for v in results["pairs"].values()] == [2, 2]
+    # Each record names its two images (rfp compare's interval over images),
+    # the files its pair name was made from.
+    for recs in results["pairs"].values():
+        for rec in recs:
+            assert "-".join(Path(x).stem for x in rec["images"]) == rec["name"]
     assert set(results["scenes"]["reichstag"]) >= {
         "pairs", "failures", "auc_yi", "auc", "stats",
     }  # fmt: skip
