@@ -81,7 +81,9 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     ),
     "compare": (
         "learner.eval.compare",
-        "paired bootstrap of the AUC difference of two evaluated methods",
+        "paired bootstrap of the AUC difference of two evaluated methods, over "
+        "pairs, over images (pairs sharing an image move together) and, with "
+        "several networks on a side, over networks",
         "output",
     ),
 }
