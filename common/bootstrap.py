@@ -205,20 +205,18 @@ def paired_bootstrap(
     sa = statistic(np.asarray(a, np.float64).reshape(-1))
     sb = statistic(np.asarray(b, np.float64).reshape(-1))
     out = {"a": float(sa), "b": float(sb), "diff": float(sb - sa), "lo": lo, "hi": hi}
-    if networks is not None:
-        a2 = np.asarray(a, np.float64).reshape(len(a), -1)  # (n, S_a)
-        b2 = np.asarray(b, np.float64).reshape(len(b), -1)  # (n, S_b)
-        dist = network_distribution(a2, b2, *networks, statistic, resamples, seed)
-        out["networks_lo"], out["networks_hi"] = percentile_interval(dist, level)
-    if images is not None:
-        a2 = np.asarray(a, np.float64).reshape(len(a), -1)  # (n, S_a)
-        b2 = np.asarray(b, np.float64).reshape(len(b), -1)  # (n, S_b)
-        for key, names in (("images", None), ("networks_images", networks)):
-            if key == "networks_images" and names is None:
-                continue
-            names = names or (["a"] * a2.shape[1], ["b"] * b2.shape[1])
+    a2 = np.asarray(a, np.float64).reshape(len(a), -1)  # (n, S_a)
+    b2 = np.asarray(b, np.float64).reshape(len(b), -1)  # (n, S_b)
+    # Each further interval: the networks drawn (or one a side) and the rows.
+    one = (["a"] * a2.shape[1], ["b"] * b2.shape[1])
+    for key, names, rows in (
+        ("networks", networks, None),
+        ("images", one if images is not None else None, images),
+        ("networks_images", networks if images is not None else None, images),
+    ):
+        if names is not None:
             dist = network_distribution(
-                a2, b2, *names, statistic, resamples, seed, rows=images
+                a2, b2, *names, statistic, resamples, seed, rows=rows
             )
             out[f"{key}_lo"], out[f"{key}_hi"] = percentile_interval(dist, level)
     return out

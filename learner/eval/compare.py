@@ -161,8 +161,10 @@ def compare(
         if images is not None:
             scene_of = [r.get("scene", name) for r in recs[0]]
             rows = image_rows(*images, scene_of)
-            keys = (zip(scene_of, side, strict=True) for side in images)
-            n_images = len({key for side in keys for key in side})
+            n_images = len(
+                {*zip(scene_of, images[0], strict=True)}
+                | {*zip(scene_of, images[1], strict=True)}
+            )
         out[name] = {
             "pairs": len(pairs),
             "seeds": [len(ra), len(rb)],
