@@ -120,6 +120,50 @@ def auc_exact(
     return out
 
 
+def auc_exact_weighted(
+    errors: Iterable[float], weights: np.ndarray, T: float
+) -> np.ndarray:
+    """:func:`auc_exact` at ``T`` of the multisets that hold error ``i`` of
+    ``errors`` ``(N,)`` ``weights[r, i]`` times, ``weights`` ``(R, N)`` of
+    non-negative integers, ``(R,)``; an empty row gives 0.
+
+    A bootstrap resample is such a multiset, so this reads every resample in
+    one pass instead of sorting each. The trapezoid through the sorted errors
+    is the step-shaped recall's area plus half a step of height ``1 / W`` (for
+    ``W`` errors) at every distinct error below ``T``, so its area times ``W``
+    is ``sum_i w_i (T - e_i)_+`` plus half the largest error below ``T``."""
+    e = clean_errors(errors)
+    w = np.asarray(weights, dtype=np.float64).reshape(-1, len(e))  # (R, N)
+    below = np.flatnonzero(e < T)
+    below = below[np.argsort(e[below], kind="stable")]  # ascending errors
+    wb = w[:, below]  # (R, N_below)
+    area = wb @ (T - e[below])  # (R,)
+    if len(below):
+        held = wb > 0
+        # The largest error below T that the row holds: its last held column.
+        last = held.shape[1] - 1 - np.argmax(held[:, ::-1], axis=1)  # (R,)
+        area += np.where(held.any(axis=1), e[below][last], 0.0) / 2.0
+    total = w.sum(axis=1)
+    return np.where(total > 0, area / (np.maximum(total, 1.0) * T), 0.0)
+
+
+def auc_yi_weighted(
+    errors: Iterable[float],
+    weights: np.ndarray,
+    T: float,
+    step: float = YI_STEP_DEG,
+) -> np.ndarray:
+    """:func:`auc_yi` at ``T`` of the multisets ``weights`` ``(R, N)`` makes of
+    ``errors`` ``(N,)`` (as :func:`auc_exact_weighted`), ``(R,)``: each error's
+    share of the steps it is below, averaged with the weights."""
+    e = clean_errors(errors)
+    w = np.asarray(weights, dtype=np.float64).reshape(-1, len(e))  # (R, N)
+    steps = step * np.arange(1, int(round(T / step)) + 1)  # (T / step,)
+    share = (e[:, None] < steps[None, :]).mean(axis=1)  # (N,)
+    total = w.sum(axis=1)
+    return np.where(total > 0, (w @ share) / np.maximum(total, 1.0), 0.0)
+
+
 def _key(T: float) -> str:
     return str(int(T)) if float(T).is_integer() else str(T)
 

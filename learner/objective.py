@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from common import sampling
-from common.bootstrap import paired_bootstrap
+from common.bootstrap import MEAN, paired_bootstrap
 from common.config import Config, SamplingConfig
 from common.metrics import pair_gt_inlier_mask
 from common.models.base import FeatureNet
@@ -126,7 +126,7 @@ def summarise(scores: dict[str, np.ndarray], scenes: list[str]) -> dict:
         means = arr.mean(1)  # (P, 4)
         result[name] = {
             group: {
-                m: paired_bootstrap(ref[idx, j], means[idx, j], np.mean)
+                m: paired_bootstrap(ref[idx, j], means[idx, j], MEAN)
                 for j, m in enumerate(MEASURES)
             }
             for group, idx in groups.items()

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from common.bootstrap import (
+    MEAN,
+    MultisetStatistic,
     auc_differences,
     bootstrap_distribution,
     bootstrap_statistic,
@@ -16,7 +18,7 @@ from common.bootstrap import (
     paired_bootstrap,
     percentile_interval,
 )
-from common.metrics import auc_exact
+from common.metrics import auc_exact, auc_exact_weighted
 
 
 def test_two_pairs_enumerated():
@@ -181,7 +183,7 @@ def test_images_are_drawn_and_each_pair_follows_both_its_images():
     draws = 24_000
     seen = {}
     for _ in range(draws):
-        counts = tuple(np.bincount(draw(rng), minlength=3))
+        counts = tuple(int(c) for c in draw(rng))
         seen[counts] = seen.get(counts, 0) + 1
     assert set(seen) == set(want)
     for counts, p in want.items():
@@ -195,7 +197,7 @@ def test_an_image_is_one_of_its_scene():
     appear together."""
     draw = image_rows(["A", "A"], ["B", "B"], ["s1", "s2"])
     rng = np.random.default_rng(4)
-    counts = np.array([np.bincount(draw(rng), minlength=2) for _ in range(8000)])
+    counts = np.array([draw(rng) for _ in range(8000)])
     assert set(np.unique(counts)) == {0, 1}
     # Neither appears in 1/4 of the draws, which are drawn again: 1/3 each.
     for outcome in ((1, 0), (0, 1), (1, 1)):
@@ -223,3 +225,50 @@ def test_the_interval_over_images_widens_where_pairs_share_an_image():
     )
     assert np.mean(dist == -2.0) == pytest.approx(6 / 24, abs=0.03)
     assert np.mean(dist == 1.0) == pytest.approx(12 / 24, abs=0.03)
+
+
+def _auc10(errors):
+    return auc_exact(errors, (10,))["10"]
+
+
+AUC10 = MultisetStatistic(_auc10, lambda e, counts: auc_exact_weighted(e, counts, 10))
+
+
+def test_the_resamples_are_the_generators_index_draws():
+    """The pair bootstrap, computed here without the module: the generator's
+    ``(R, n)`` indices, each resample's errors gathered and their AUC taken,
+    one resample at a time. The module reads the same draws as counts."""
+    rng = np.random.default_rng(0)
+    a = rng.exponential(10.0, size=(30, 2))
+    b = rng.exponential(8.0, size=(30, 3))
+    b[rng.random(b.shape) < 0.1] = 180.0
+    idx = np.random.default_rng(7).integers(0, 30, size=(500, 30))
+    want = [_auc10(b[i].ravel()) - _auc10(a[i].ravel()) for i in idx]
+    for statistic in (AUC10, _auc10):
+        got = bootstrap_distribution(a, b, statistic, resamples=500, seed=7)
+        np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+def test_counts_and_one_call_per_resample_give_the_same_intervals():
+    """Every interval (pairs, networks, images, both) of an AUC read from the
+    resamples' counts at once equals the one of the plain function called on
+    each resample's repeated values; the mean likewise."""
+    rng = np.random.default_rng(1)
+    a = rng.exponential(10.0, size=(12, 2))
+    b = rng.exponential(8.0, size=(12, 4))
+    networks = (["p", "p"], ["x", "x", "y", "y"])
+    # Two scenes: s's pairs among images A-D, t's among D-F.
+    images = image_rows(
+        list("AABBCCABDDEF"), list("BCCDDAEEEFFE"), [*"s" * 8, *"t" * 4]
+    )
+    keys = {"a", "b", "diff", "lo", "hi"} | {
+        f"{kind}_{end}"
+        for kind in ("networks", "images", "networks_images")
+        for end in ("lo", "hi")
+    }
+    for fast, slow in ((AUC10, _auc10), (MEAN, np.mean)):
+        args = dict(resamples=300, seed=3, networks=networks, images=images)
+        got = paired_bootstrap(a, b, fast, **args)
+        want = paired_bootstrap(a, b, slow, **args)
+        assert set(got) == set(want) == keys
+        assert got == pytest.approx(want, abs=1e-12)

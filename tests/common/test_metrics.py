@@ -9,7 +9,9 @@ from common.geometry import essential_from_pose
 from common.metrics import (
     FAILURE_ERROR_DEG,
     auc_exact,
+    auc_exact_weighted,
     auc_yi,
+    auc_yi_weighted,
     clean_errors,
     cumulative_curve,
     estimate_error,
@@ -104,6 +106,40 @@ def test_both_aucs_match_second_implementations(seed):
         y = _recall_pointwise(errors, x, T)
         numeric = float(np.sum((y[1:] + y[:-1]) / 2 * np.diff(x))) / T
         assert auc_exact(errors)[str(T)] == pytest.approx(numeric, abs=2e-4)
+
+
+def test_weighted_aucs_by_hand():
+    """Errors 2 and 2 to T = 10: the curve runs (0, 0), (2, 1/2), (2, 1), (10, 1),
+    area 0.5 + 8 = 8.5, AUC 0.85; a 5 three times runs (0, 0), (5, 1/3), ...,
+    (10, 1), area 5 / 6 + 5, AUC 7 / 12. Yi's form counts a 2 below both steps
+    of T = 10 and a 5 below one."""
+    counts = np.array([[1, 1, 0], [0, 0, 3], [0, 0, 0]])
+    errors = [2.0, 2.0, 5.0]
+    assert auc_exact_weighted(errors, counts, 10) == pytest.approx([0.85, 7 / 12, 0.0])
+    assert auc_yi_weighted(errors, counts, 10) == pytest.approx([1.0, 0.5, 0.0])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_weighted_aucs_are_those_of_the_repeated_errors(seed):
+    """A row of counts is the multiset that repeats each error as often: the
+    weighted forms must equal :func:`auc_exact` and :func:`auc_yi` of it, with
+    ties, errors at 0 and at the thresholds, failures and absent errors."""
+    rng = np.random.default_rng(seed)
+    errors = np.concatenate(
+        [rng.exponential(8.0, size=30), [0.0, 5.0, 10.0, 20.0, 3.0, 3.0, 180.0]]
+    )
+    errors[rng.integers(0, len(errors))] = np.nan  # a failure
+    counts = rng.integers(0, 3, size=(25, len(errors)))
+    counts[0] = 0
+    counts[1] = 0
+    counts[1, np.argmax(errors)] = 2  # only errors beyond every threshold
+    for T in (5, 10, 20):
+        exact = auc_exact_weighted(errors, counts, T)
+        yi = auc_yi_weighted(errors, counts, T)
+        for r, c in enumerate(counts):
+            repeated = np.repeat(errors, c)
+            assert exact[r] == pytest.approx(auc_exact(repeated, (T,))[str(T)])
+            assert yi[r] == pytest.approx(auc_yi(repeated, (T,))[str(T)])
 
 
 def test_non_finite_errors_count_as_failures_and_empty_is_zero():

@@ -200,7 +200,9 @@ def test_several_networks_get_an_interval_over_networks_and_pairs(tmp_path):
     assert saved["b"] == "x, y"
     table = out.with_suffix(".md").read_text()
     assert "a's 1 and b's 2 networks" in table
-    assert f"[{yy:+.3f}, {xx:+.3f}] |" in table
+    # The table prints the saved bounds (checked against yy and xx above): xx's
+    # 0.3625 sits on a rounding boundary that float sums may take either way.
+    assert f"[{d['networks_lo']:+.3f}, {d['networks_hi']:+.3f}] |" in table
     # Evaluations under one label stay one network: no second interval.
     main(["compare", *flags[:6], "--resamples", "50", "--output", str(out)])
     saved = json.loads(out.read_text())["scenes"]["all"]
