@@ -333,7 +333,9 @@ def _write(result: dict, means: dict, out: Path) -> Path:
         for n, ab in means.items()
         for side, m in zip(("train", "held_out"), ab, strict=True)
     }
-    np.savez_compressed(out / "transfer_means.npz", **arrays)
+    # Uncompressed: gradient means hardly compress (XFeat's 127 MB to 77 MB) and
+    # zlib took 14 s a write; the file is read back only by --pool.
+    np.savez(out / "transfer_means.npz", **arrays)
     (out / "transfer.json").write_text(json.dumps(result, indent=1))
     table = transfer_table(result)
     (out / "transfer.md").write_text(table + "\n")
