@@ -182,6 +182,18 @@ def _distributions(
     return {name: vb[name] - va[name] for name in statistics}
 
 
+def _paired(a: Sequence[float], b: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """``a`` and ``b`` as ``(n, S_a)`` and ``(n, S_b)`` float64, from ``(n,)`` or
+    ``(n, S)`` each with one ``n > 0``; otherwise a ValueError naming the shapes."""
+    a, b = (np.asarray(x, np.float64) for x in (a, b))
+    if a.ndim not in (1, 2) or b.ndim not in (1, 2) or len(a) != len(b) or not len(a):
+        raise ValueError(
+            f"paired samples of shapes (n,) or (n, S) with one n needed, got "
+            f"{a.shape} and {b.shape}"
+        )
+    return a.reshape(len(a), -1), b.reshape(len(b), -1)
+
+
 def bootstrap_distribution(
     a: Sequence[float],
     b: Sequence[float],
@@ -198,13 +210,7 @@ def bootstrap_distribution(
     (a statistic of the multiset: the order is not kept). The counts may
     differ: a reference measured under more seeds brings less of its own
     RANSAC luck into every comparison against it."""
-    a, b = (np.asarray(x, np.float64) for x in (a, b))
-    if a.ndim not in (1, 2) or b.ndim not in (1, 2) or len(a) != len(b) or not len(a):
-        raise ValueError(
-            f"paired samples of shapes (n,) or (n, S) with one n needed, got "
-            f"{a.shape} and {b.shape}"
-        )
-    a2, b2 = a.reshape(len(a), -1), b.reshape(len(b), -1)  # (n, S_a), (n, S_b)
+    a2, b2 = _paired(a, b)
     return _distributions(a2, b2, {"": statistic}, resamples, seed)[""]
 
 
@@ -314,8 +320,7 @@ def _paired_bootstraps(
     images: Rows | None,
 ) -> dict[str, dict[str, float]]:
     """:func:`paired_bootstrap` of each statistic, over shared resamples."""
-    a2 = np.asarray(a, np.float64).reshape(len(a), -1)  # (n, S_a)
-    b2 = np.asarray(b, np.float64).reshape(len(b), -1)  # (n, S_b)
+    a2, b2 = _paired(a, b)
     out = {}
     pairs = _distributions(a2, b2, statistics, resamples, seed)
     for name, statistic in statistics.items():

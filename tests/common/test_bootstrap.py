@@ -69,6 +69,10 @@ def test_unpaired_lengths_fail():
         bootstrap_distribution([1.0], [1.0, 2.0], np.mean)
     with pytest.raises(ValueError, match="one n"):
         bootstrap_distribution(np.zeros((2, 3)), np.zeros((3, 3)), np.mean)
+    with pytest.raises(ValueError, match="paired"):
+        paired_bootstrap([1.0], [1.0, 2.0], np.mean)
+    with pytest.raises(ValueError, match="paired"):
+        auc_differences([], [])
 
 
 def test_unequal_seed_counts_resample_each_pair_with_all_its_values():
