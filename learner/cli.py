@@ -79,6 +79,12 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "restore a fine-tuned XFeat's reliability level (the test threshold's count)",
         "output",
     ),
+    "headroom": (
+        "learner.eval.headroom",
+        "how far cleaner matches would move the pose: the AUC when an oracle "
+        "removes a share of each pair's false (or true) matches",
+        "output",
+    ),
     "compare": (
         "learner.eval.compare",
         "paired bootstrap of the AUC difference of two evaluated methods, over "

@@ -152,13 +152,14 @@ and optionally given a layout (else detected from the files):
 """
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The ``rfp eval`` flags: one per :class:`EvalConfig` field."""
+def add_arguments(parser: argparse.ArgumentParser, cls: type = EvalConfig) -> None:
+    """The ``rfp eval`` flags: one per field of :class:`EvalConfig` (or of a
+    stage's config that extends it, ``cls``)."""
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = _HELP_EPILOG
     flags.add_arguments(
         parser,
-        EvalConfig,
+        cls,
         repeat=("data", "features"),
         custom={
             "data": {"metavar": "[KIND:][FORMAT:]PATH"},

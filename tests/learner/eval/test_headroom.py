@@ -1,0 +1,157 @@
+"""``rfp headroom`` on a few real pairs: the removal worked out by hand, the
+untouched matches against ``rfp eval``'s own records, the removed counts against
+the ground-truth mask, and the AUCs against an independent integral."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from common.evaluation import PairMatches
+from learner.cli import main as cli
+from learner.eval.headroom import (
+    NONE,
+    HeadroomConfig,
+    check_headroom,
+    drop_matches,
+    headroom_runs,
+)
+from learner.eval.pose import run
+from tests.conftest import SHARED
+from tests.learner.eval.test_pose import independent_auc_exact
+
+TEMPLE = f"pairs:{SHARED}/data/train/temple_ring"
+BASE = dict(
+    features=("xfeat",),
+    data=(TEMPLE,),
+    max_pairs=4,
+    max_image_dim=320,
+    progress=False,
+)
+
+
+def _matches(K: int) -> PairMatches:
+    kpts = np.arange(2 * K, dtype=np.float64).reshape(K, 2)
+    return PairMatches(
+        kpts0=kpts,
+        kpts1=kpts + 1,
+        idx0=np.arange(K),
+        idx1=np.arange(K)[::-1].copy(),
+        ratio=np.linspace(0.1, 0.9, K),
+    )
+
+
+def test_drop_matches_by_hand():
+    m = _matches(8)
+    gt = np.array([1, 0, 0, 1, 0, 1, 0, 0], dtype=bool)
+    order = [7, 0, 4, 3, 1, 6, 5, 2]  # false in order: 7 4 1 6 2; true: 0 3 5
+    cases = {
+        (False, 0.0): [0, 1, 2, 3, 4, 5, 6, 7],
+        (False, 0.4): [0, 1, 2, 3, 5, 6],  # 2 of 5 false: 7 and 4
+        (False, 1.0): [0, 3, 5],
+        (True, 0.34): [1, 2, 3, 4, 5, 6, 7],  # 1 of 3 true: 0
+        (True, 1.0): [1, 2, 4, 6, 7],
+    }
+    for (true, fraction), kept in cases.items():
+        out = drop_matches(m, gt, true, fraction, order)
+        np.testing.assert_array_equal(out.idx0, m.idx0[kept])
+        np.testing.assert_array_equal(out.idx1, m.idx1[kept])
+        np.testing.assert_array_equal(out.ratio, m.ratio[kept])
+        assert out.kpts0 is m.kpts0 and out.kpts1 is m.kpts1
+
+
+def test_larger_fractions_remove_what_smaller_ones_did():
+    rng = np.random.default_rng(3)
+    m = _matches(200)
+    gt = rng.random(200) < 0.3
+    order = rng.permutation(200)
+    previous = set(range(200))
+    for fraction in (0.0, 0.1, 0.25, 0.5, 0.9, 1.0):
+        kept = set(drop_matches(m, gt, False, fraction, order).idx0.tolist())
+        assert kept <= previous
+        assert len(kept) == gt.sum() + (~gt).sum() - round(fraction * (~gt).sum())
+        previous = kept
+
+
+@pytest.fixture(scope="module")
+def runs():
+    cfg = HeadroomConfig(**BASE, drop_false=(0.5, 1.0), drop_true=(1.0,), repeats=2)
+    return headroom_runs(cfg)[0]["xfeat"]
+
+
+@pytest.fixture(scope="module")
+def evaluated():
+    """``rfp eval``'s records of the pairs, under seeds 0 and 1."""
+    return [run(HeadroomConfig(**BASE, seed=s))["pairs"]["temple_ring"] for s in (0, 1)]
+
+
+def test_untouched_matches_give_rfp_evals_records(runs, evaluated):
+    for s in (0, 1):
+        ours, theirs = runs[NONE][s]["temple_ring"], evaluated[s]
+        assert len(ours) == len(theirs) == 4
+        for a, b in zip(ours, theirs, strict=True):
+            assert {k: a[k] for k in b if not k.startswith("time")} == {
+                k: b[k] for k in b if not k.startswith("time")
+            }
+
+
+def test_removed_counts_follow_the_ground_truth_mask(runs):
+    for s in (0, 1):
+        none = runs[NONE][s]["temple_ring"]
+        half = runs["false-0.5"][s]["temple_ring"]
+        clean = runs["false-1"][s]["temple_ring"]
+        no_true = runs["true-1"][s]["temple_ring"]
+        for n, h, c, t in zip(none, half, clean, no_true, strict=True):
+            false = n["matches"] - n["gt_inliers"]
+            assert false > 0 and n["gt_inliers"] > 0
+            assert h["gt_inliers"] == c["gt_inliers"] == n["gt_inliers"]
+            assert h["matches"] == n["matches"] - round(0.5 * false)
+            assert c["matches"] == n["gt_inliers"]
+            assert t["gt_inliers"] == 0 and t["matches"] == false
+
+
+def test_stage_writes_the_comparison_and_checks_its_flags(tmp_path, capsys, evaluated):
+    out = tmp_path / "h.json"
+    data = ["--features", "xfeat", "--data", TEMPLE, "--max-pairs", "4"]
+    args = [*data, "--max-image-dim", "320", "--no-progress", "--resamples", "100"]
+    cli(
+        [
+            "headroom",
+            *args,
+            "--drop-false",
+            "1",
+            "--drop-true",
+            "1",
+            "--repeats",
+            "1",
+            "--output",
+            str(out),
+        ]
+    )
+    result = json.loads(out.read_text())["headroom"]["xfeat"]
+    assert set(result) == {"false-1", "true-1"}
+    auc = result["false-1"]["all"]["auc"]["auc@10"]
+    expected = independent_auc_exact([r["error"] for r in evaluated[0]], 10)
+    assert auc["a"] == pytest.approx(expected, abs=1e-4)
+    assert auc["diff"] == pytest.approx(auc["b"] - auc["a"])
+    assert result["false-1"]["all"]["stats_b"]["gt_inlier_ratio"] == 1.0
+    true = np.mean([r["gt_inliers"] for r in evaluated[0]])
+    assert result["false-1"]["all"]["true_a"] == pytest.approx(true)
+    assert result["false-1"]["all"]["true_b"] == pytest.approx(true)
+    assert result["true-1"]["temple_ring"]["true_b"] == 0
+    table = out.with_suffix(".md").read_text()
+    assert table.count("| xfeat |") == 6  # none and two variants, each scene and all
+
+    for bad, field in (
+        (["--drop-false", "1.5"], "--drop-false"),
+        (["--repeats", "0"], "--repeats"),
+        (["--workers", "2"], "--workers"),
+    ):
+        with pytest.raises(SystemExit) as e:
+            cli(["headroom", *data, *bad, "--output", str(tmp_path / "x.json")])
+        assert e.value.code == 2
+        assert field in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--drop-true"):
+        check_headroom(HeadroomConfig(**BASE, drop_true=(-0.1,)))
