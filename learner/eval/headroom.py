@@ -21,9 +21,9 @@ paired bootstrap intervals over pairs and over images, per scene and pooled.
 Writes ``--output`` (JSON, the comparisons) and the markdown table beside it.
 
 Measured on issue 15's held-out scenes with pretrained XFeat (docs/measurements-
-xfeat.md, session 30): +2 AUC@10 points need about a tenth to a fifth fewer false
-matches at the same true ones, while the fine-tuned networks moved the test
-procedure's true matches by at most a few of 232 a pair.
+xfeat.md, session 30): +2 AUC@10 points take about 7-10 % fewer false matches at
+the same true ones, while no fine-tuned network lowered the test procedure's
+false matches by more than 3 % (and each lost true ones with them).
 """
 
 from __future__ import annotations
