@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -49,9 +48,8 @@ from common.evaluation import (
 )
 from common.metrics import gt_inlier_mask
 from learner.eval.compare import compare
-from learner.eval.pose import BadDataError
 from learner.eval.pose import add_arguments as add_eval_arguments
-from learner.eval.report import bad_input_report
+from learner.eval.pose import checked_items
 from rollout.evaluator import PairEvaluator
 
 #: The untouched matches, the reference of every comparison.
@@ -124,22 +122,10 @@ def headroom_runs(cfg: HeadroomConfig) -> tuple[dict, list[dict]]:
     """Records ``{method: {variant: [{scene: [record]} per seed]}}`` and the
     skipped bad entries (``--skip-bad``)."""
     evaluator = PairEvaluator(cfg)
-    bad = evaluator.bad_entries()
-    if bad and not cfg.skip_bad:
-        raise BadDataError(bad)
-    if bad:
-        print(
-            f"skipping {len(bad)} bad entries (--skip-bad):\n" + bad_input_report(bad),
-            file=sys.stderr,
-        )
-    spoilt = {(b["data"], b["pair"]) for b in bad}
+    items, bad, scenes = checked_items(cfg, evaluator)
     datasets = evaluator.datasets
-    items = [
-        it for it in evaluator.items() if (datasets[it[0]][0].path, it[1]) not in spoilt
-    ]
     seeds = range(cfg.seed, cfg.seed + cfg.repeats)
     todo = variants(cfg)
-    scenes = [ds.scene for _, ds, _ in datasets]
     runs = {
         m.label: {v: [{s: [] for s in scenes} for _ in seeds] for v in todo}
         for m in evaluator.methods
@@ -172,7 +158,7 @@ def headroom_runs(cfg: HeadroomConfig) -> tuple[dict, list[dict]]:
                     )
                     if images is not None:
                         rec["images"] = images
-                    runs[method.label][name][j][ds.scene].append(rec)
+                    runs[method.label][name][j][scenes[d]].append(rec)
     return runs, bad
 
 

@@ -59,20 +59,7 @@ def run(cfg: EvalConfig) -> dict:
     check_config(cfg)
     evaluator = PairEvaluator(cfg)
     specs, methods, datasets = evaluator.specs, evaluator.methods, evaluator.datasets
-    scene_names = _unique([ds.scene for _, ds, _ in datasets])
-    # The whole data checked first: every bad entry reported at once.
-    bad = evaluator.bad_entries()
-    if bad and not cfg.skip_bad:
-        raise BadDataError(bad)
-    if bad:
-        print(
-            f"skipping {len(bad)} bad entries (--skip-bad):\n" + bad_input_report(bad),
-            file=sys.stderr,
-        )
-    spoilt = {(b["data"], b["pair"]) for b in bad}
-    items = [
-        it for it in evaluator.items() if (datasets[it[0]][0].path, it[1]) not in spoilt
-    ]
+    items, bad, scene_names = checked_items(cfg, evaluator)
     bar = tqdm(total=len(items), unit="pair", disable=not cfg.progress)
     per_pair = evaluate_pairs(cfg, evaluator, items, on_done=lambda: bar.update(1))
     bar.close()
@@ -95,6 +82,30 @@ def run(cfg: EvalConfig) -> dict:
         only = out["methods"][methods[0].label]
         out.update(scenes=only["scenes"], mean=only["mean"], pairs=only["pairs"])
     return out
+
+
+def checked_items(
+    cfg: EvalConfig, evaluator: PairEvaluator
+) -> tuple[list[tuple[int, int, int]], list[dict], list[str]]:
+    """The pairs to evaluate (:meth:`PairEvaluator.items`), the bad entries and
+    each folder's scene name (made unique). The whole data is checked first, so
+    every bad entry is reported at once: :class:`BadDataError` unless
+    ``skip_bad``, which leaves them out and says so."""
+    datasets = evaluator.datasets
+    scene_names = _unique([ds.scene for _, ds, _ in datasets])
+    bad = evaluator.bad_entries()
+    if bad and not cfg.skip_bad:
+        raise BadDataError(bad)
+    if bad:
+        print(
+            f"skipping {len(bad)} bad entries (--skip-bad):\n" + bad_input_report(bad),
+            file=sys.stderr,
+        )
+    spoilt = {(b["data"], b["pair"]) for b in bad}
+    items = [
+        it for it in evaluator.items() if (datasets[it[0]][0].path, it[1]) not in spoilt
+    ]
+    return items, bad, scene_names
 
 
 class BadDataError(ValueError):
