@@ -56,6 +56,25 @@ class PairMatches:
         return int(len(self.idx0))
 
 
+def drop_matches(
+    matches: PairMatches, gt: np.ndarray, true: bool, fraction: float, order
+) -> PairMatches:
+    """``matches`` without the first ``round(fraction * n)`` of its ``n`` true
+    (``true``) or false matches in ``order`` (a permutation of the K matches);
+    ``gt`` ``(K,)`` marks the true ones. The key points stay. ``rfp headroom``'s
+    oracle: how the pose would move with cleaner matches."""
+    order = np.asarray(order)
+    pool = order[gt[order] == true]
+    keep = np.ones(len(gt), dtype=bool)
+    keep[pool[: int(round(fraction * len(pool)))]] = False
+    return replace(
+        matches,
+        idx0=matches.idx0[keep],
+        idx1=matches.idx1[keep],
+        ratio=matches.ratio[keep],
+    )
+
+
 class FeatureMethod:
     """A feature configuration: detection, description and matching of a pair."""
 

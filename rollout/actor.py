@@ -76,12 +76,21 @@ class PairEvalActor:
         torch.set_num_threads(1)
         self.evaluator = PairEvaluator(cfg, quiet=True)
 
-    def evaluate(self, d: int, i: int, index: int) -> dict:
-        return self.evaluator.evaluate(d, i, index)
+    def evaluate(self, d: int, i: int, index: int, call: str, args: tuple) -> dict:
+        return getattr(self.evaluator, call)(d, i, index, *args)
 
 
-def evaluate_on_actors(cfg, items: list, num_actors: int, on_done=None) -> list[dict]:
-    """Records of ``items`` ``(dataset, pair, index)`` in order, on Ray actors.
+def evaluate_on_actors(
+    cfg,
+    items: list,
+    num_actors: int,
+    on_done=None,
+    call: str = "evaluate",
+    args: tuple = (),
+) -> list[dict]:
+    """Records of ``items`` ``(dataset, pair, index)`` in order, on Ray actors:
+    each actor's :class:`PairEvaluator` method ``call`` with ``args`` after the
+    item (``evaluate_variants`` for ``rfp headroom``).
 
     Pairs are handed out one at a time as actors free up (pairs differ in cost);
     order-independent seeds make the result equal to the in-process one.
@@ -100,7 +109,7 @@ def evaluate_on_actors(cfg, items: list, num_actors: int, on_done=None) -> list[
         for actor in actors:
             if todo:
                 k, it = todo.pop(0)
-                running[actor.evaluate.remote(*it)] = (k, actor)
+                running[actor.evaluate.remote(*it, call, args)] = (k, actor)
         while running:
             (ref,), _ = ray.wait(list(running), num_returns=1)
             k, actor = running.pop(ref)
@@ -109,7 +118,7 @@ def evaluate_on_actors(cfg, items: list, num_actors: int, on_done=None) -> list[
                 on_done()
             if todo:
                 k2, it = todo.pop(0)
-                running[actor.evaluate.remote(*it)] = (k2, actor)
+                running[actor.evaluate.remote(*it, call, args)] = (k2, actor)
         for actor in actors:
             ray.kill(actor)
         return out  # type: ignore[return-value]

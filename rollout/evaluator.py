@@ -27,13 +27,15 @@ from common.evaluation import (
     FeatureMethod,
     NetworkMethod,
     build_method,
+    drop_matches,
     eval_estimator_config,
     evaluate_matches,
     evaluate_pair,
     json_record,
     pair_rng,
 )
-from common.metrics import scene_summary
+from common.geometry import normalize_points
+from common.metrics import gt_inlier_mask, scene_summary
 from common.models.ngransac import NGRansacNet, load_ngransac
 from common.models.registry import build_backbone
 from common.system import resolve_device
@@ -235,9 +237,7 @@ class PairEvaluator:
         """Records of one pair, per method label."""
         ds = self.datasets[d][1]
         pair = ds[i]
-        # The pair's two images, for rfp compare's interval over images (pairs
-        # sharing an image are not independent); the readers all name them.
-        images = list(ds.pair_images(i)) if hasattr(ds, "pair_images") else None
+        images = _images(ds, i)
         with torch.no_grad():
             out = {
                 m.label: json_record(
@@ -251,6 +251,53 @@ class PairEvaluator:
             for record in out.values():
                 record["images"] = images
         return out
+
+    def evaluate_variants(
+        self,
+        d: int,
+        i: int,
+        index: int,
+        variants: dict[str, tuple[bool, float]],
+        seeds: list[int],
+    ) -> dict[str, dict[str, list[dict]]]:
+        """``rfp headroom``'s records of one pair: ``{method label: {variant:
+        [record per seed]}}``. Each network matches the pair once; a variant
+        ``(true, fraction)`` is :func:`common.evaluation.drop_matches` of those
+        matches, estimated under each seed with ``rfp eval``'s generator of that
+        seed, so ``(False, 0.0)`` gives ``evaluate``'s records under it."""
+        ds = self.datasets[d][1]
+        pair = ds[i]
+        images = _images(ds, i)
+        out: dict[str, dict[str, list[dict]]] = {}
+        for method in self.methods:
+            with torch.no_grad():
+                matches = method.match(pair)
+            k0 = normalize_points(matches.kpts0[matches.idx0], pair.K0)  # (K, 2)
+            k1 = normalize_points(matches.kpts1[matches.idx1], pair.K1)
+            gt = gt_inlier_mask(k0, k1, pair.T_0to1)
+            out[method.label] = {name: [] for name in variants}
+            for s in seeds:
+                # A removal order per seed: which matches go moves the AUC by
+                # points at small fractions, and the seeds average it with
+                # RANSAC's luck. Within a seed the variants nest.
+                order = np.random.default_rng([s, index]).permutation(len(gt))
+                for name, (true, fraction) in variants.items():
+                    kept = drop_matches(matches, gt, true, fraction, order)
+                    rec = json_record(
+                        evaluate_matches(
+                            pair, kept, self.est_cfg, pair_rng(s, index), self.ngransac
+                        )
+                    )
+                    if images is not None:
+                        rec["images"] = images
+                    out[method.label][name].append(rec)
+        return out
+
+
+def _images(ds, i: int) -> list[str] | None:
+    """The pair's two images, for rfp compare's interval over images (pairs
+    sharing an image are not independent); the readers all name them."""
+    return list(ds.pair_images(i)) if hasattr(ds, "pair_images") else None
 
 
 class _Unreadable:

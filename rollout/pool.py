@@ -144,18 +144,21 @@ def evaluate_pairs(
     evaluator: PairEvaluator,
     items: list[tuple[int, int, int]],
     on_done: Callable[[], None] | None = None,
+    call: str = "evaluate",
+    args: tuple = (),
 ) -> list[dict]:
     """Records of ``items`` ``(dataset, pair, index)`` in order: in this process
     with ``evaluator`` for ``cfg.workers = 0``, else on ``cfg.workers`` Ray actors
     (one :class:`PairEvaluator` each; the same records, since each pair's seed
-    depends on its index only)."""
+    depends on its index only). ``call`` names the evaluator's method, given the
+    item and then ``args``."""
     if cfg.workers > 0:
         from rollout.actor import evaluate_on_actors  # Ray only when asked for
 
-        return evaluate_on_actors(cfg, items, cfg.workers, on_done=on_done)
+        return evaluate_on_actors(cfg, items, cfg.workers, on_done, call, args)
     out = []
     for d, i, index in items:
-        out.append(evaluator.evaluate(d, i, index))
+        out.append(getattr(evaluator, call)(d, i, index, *args))
         if on_done is not None:
             on_done()
     return out

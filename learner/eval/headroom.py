@@ -18,7 +18,9 @@ Every variant runs under the estimator seeds ``--seed`` to ``--seed + --repeats
 matches give ``rfp eval --seed s``'s records exactly), and is compared with the
 untouched matches by :func:`learner.eval.compare.compare`: AUC differences with
 paired bootstrap intervals over pairs and over images, per scene and pooled.
-Writes ``--output`` (JSON, the comparisons) and the markdown table beside it.
+Pairs are evaluated in this process, or with ``--workers N`` on Ray actors (the
+same records; :meth:`rollout.evaluator.PairEvaluator.evaluate_variants`). Writes
+``--output`` (JSON, the comparisons) and the markdown table beside it.
 
 Measured on issue 15's held-out scenes with pretrained XFeat (docs/measurements-
 xfeat.md, session 30): +2 AUC@10 points take about 7-10 % fewer false matches at
@@ -30,27 +32,19 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from common import flags
 from common.eval_spec import EvalConfig, check_config
-from common.evaluation import (
-    PairMatches,
-    evaluate_matches,
-    json_record,
-    normalize_points,
-    pair_rng,
-)
-from common.metrics import gt_inlier_mask
 from learner.eval.compare import compare
 from learner.eval.pose import add_arguments as add_eval_arguments
 from learner.eval.pose import checked_items
 from rollout.evaluator import PairEvaluator
+from rollout.pool import evaluate_pairs
 
 #: The untouched matches, the reference of every comparison.
 NONE = "none"
@@ -81,8 +75,6 @@ def check_headroom(cfg: HeadroomConfig) -> None:
         raise ValueError("--drop-false, --drop-true: give at least one fraction")
     if cfg.repeats < 1:
         raise ValueError(f"--repeats {cfg.repeats}: at least 1")
-    if cfg.workers:
-        raise ValueError("--workers: rfp headroom runs in one process (0)")
     if cfg.wandb != "disabled":
         raise ValueError("--wandb: rfp headroom writes files only (disabled)")
 
@@ -90,24 +82,6 @@ def check_headroom(cfg: HeadroomConfig) -> None:
 def variant_name(kind: str, fraction: float) -> str:
     """``false-0.2``: the variant that removes 20 % of the false matches."""
     return f"{kind}-{fraction:g}"
-
-
-def drop_matches(
-    matches: PairMatches, gt: np.ndarray, true: bool, fraction: float, order
-) -> PairMatches:
-    """``matches`` without the first ``round(fraction * n)`` of its ``n`` true
-    (``true``) or false matches in ``order`` (a permutation of the K matches);
-    ``gt`` ``(K,)`` marks the true ones. The key points stay."""
-    order = np.asarray(order)
-    pool = order[gt[order] == true]
-    keep = np.ones(len(gt), dtype=bool)
-    keep[pool[: int(round(fraction * len(pool)))]] = False
-    return replace(
-        matches,
-        idx0=matches.idx0[keep],
-        idx1=matches.idx1[keep],
-        ratio=matches.ratio[keep],
-    )
 
 
 def variants(cfg: HeadroomConfig) -> dict[str, tuple[bool, float]]:
@@ -120,45 +94,26 @@ def variants(cfg: HeadroomConfig) -> dict[str, tuple[bool, float]]:
 
 def headroom_runs(cfg: HeadroomConfig) -> tuple[dict, list[dict]]:
     """Records ``{method: {variant: [{scene: [record]} per seed]}}`` and the
-    skipped bad entries (``--skip-bad``)."""
+    skipped bad entries (``--skip-bad``), in this process or on ``--workers``
+    Ray actors (the same records)."""
     evaluator = PairEvaluator(cfg)
     items, bad, scenes = checked_items(cfg, evaluator)
-    datasets = evaluator.datasets
-    seeds = range(cfg.seed, cfg.seed + cfg.repeats)
+    seeds = list(range(cfg.seed, cfg.seed + cfg.repeats))
     todo = variants(cfg)
     runs = {
         m.label: {v: [{s: [] for s in scenes} for _ in seeds] for v in todo}
         for m in evaluator.methods
     }
-    for d, i, index in tqdm(items, unit="pair", disable=not cfg.progress):
-        ds = datasets[d][1]
-        pair = ds[i]
-        images = list(ds.pair_images(i)) if hasattr(ds, "pair_images") else None
-        for method in evaluator.methods:
-            with torch.no_grad():
-                matches = method.match(pair)
-            k0 = normalize_points(matches.kpts0[matches.idx0], pair.K0)  # (K, 2)
-            k1 = normalize_points(matches.kpts1[matches.idx1], pair.K1)
-            gt = gt_inlier_mask(k0, k1, pair.T_0to1)
-            for j, s in enumerate(seeds):
-                # A removal order per seed: which matches go moves the AUC by
-                # points at small fractions, and the seeds average it with
-                # RANSAC's luck. Within a seed the variants nest.
-                order = np.random.default_rng([s, index]).permutation(len(gt))
-                for name, (true, fraction) in todo.items():
-                    kept = drop_matches(matches, gt, true, fraction, order)
-                    rec = json_record(
-                        evaluate_matches(
-                            pair,
-                            kept,
-                            evaluator.est_cfg,
-                            pair_rng(s, index),
-                            evaluator.ngransac,
-                        )
-                    )
-                    if images is not None:
-                        rec["images"] = images
-                    runs[method.label][name][j][scenes[d]].append(rec)
+    bar = tqdm(total=len(items), unit="pair", disable=not cfg.progress)
+    per_pair = evaluate_pairs(
+        cfg, evaluator, items, bar.update, "evaluate_variants", (todo, seeds)
+    )
+    bar.close()
+    for (d, _, _), recs in zip(items, per_pair, strict=True):
+        for label, by_variant in recs.items():
+            for name, by_seed in by_variant.items():
+                for j, rec in enumerate(by_seed):
+                    runs[label][name][j][scenes[d]].append(rec)
     return runs, bad
 
 

@@ -15,6 +15,7 @@ from common.evaluation import (
     PairMatches,
     RootSiftMethod,
     build_method,
+    drop_matches,
     eval_estimator_config,
     evaluate_matches,
     evaluate_pair,
@@ -267,3 +268,46 @@ def test_xfeat_paper_procedure_on_a_small_pair(tum_pair):
     assert (k0 >= 4).all() and (k0[:, 0] < 320 - 4).all() and (k0[:, 1] < 240 - 4).all()
     assert np.array_equal(k0, np.round(k0))
     assert rec["error"] < 10.0
+
+
+def _matches(K: int) -> PairMatches:
+    kpts = np.arange(2 * K, dtype=np.float64).reshape(K, 2)
+    return PairMatches(
+        kpts0=kpts,
+        kpts1=kpts + 1,
+        idx0=np.arange(K),
+        idx1=np.arange(K)[::-1].copy(),
+        ratio=np.linspace(0.1, 0.9, K),
+    )
+
+
+def test_drop_matches_by_hand():
+    m = _matches(8)
+    gt = np.array([1, 0, 0, 1, 0, 1, 0, 0], dtype=bool)
+    order = [7, 0, 4, 3, 1, 6, 5, 2]  # false in order: 7 4 1 6 2; true: 0 3 5
+    cases = {
+        (False, 0.0): [0, 1, 2, 3, 4, 5, 6, 7],
+        (False, 0.4): [0, 1, 2, 3, 5, 6],  # 2 of 5 false: 7 and 4
+        (False, 1.0): [0, 3, 5],
+        (True, 0.34): [1, 2, 3, 4, 5, 6, 7],  # 1 of 3 true: 0
+        (True, 1.0): [1, 2, 4, 6, 7],
+    }
+    for (true, fraction), kept in cases.items():
+        out = drop_matches(m, gt, true, fraction, order)
+        np.testing.assert_array_equal(out.idx0, m.idx0[kept])
+        np.testing.assert_array_equal(out.idx1, m.idx1[kept])
+        np.testing.assert_array_equal(out.ratio, m.ratio[kept])
+        assert out.kpts0 is m.kpts0 and out.kpts1 is m.kpts1
+
+
+def test_larger_fractions_remove_what_smaller_ones_did():
+    rng = np.random.default_rng(3)
+    m = _matches(200)
+    gt = rng.random(200) < 0.3
+    order = rng.permutation(200)
+    previous = set(range(200))
+    for fraction in (0.0, 0.1, 0.25, 0.5, 0.9, 1.0):
+        kept = set(drop_matches(m, gt, False, fraction, order).idx0.tolist())
+        assert kept <= previous
+        assert len(kept) == gt.sum() + (~gt).sum() - round(fraction * (~gt).sum())
+        previous = kept

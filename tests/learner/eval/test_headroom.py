@@ -1,6 +1,7 @@
-"""``rfp headroom`` on a few real pairs: the removal worked out by hand, the
-untouched matches against ``rfp eval``'s own records, the removed counts against
-the ground-truth mask, and the AUCs against an independent integral."""
+"""``rfp headroom`` on a few real pairs: the untouched matches against ``rfp
+eval``'s own records, the removed counts against the ground-truth mask, the AUCs
+against an independent integral, Ray actors against this process. The removal
+itself is worked out by hand in tests/common/test_evaluation.py."""
 
 from __future__ import annotations
 
@@ -9,13 +10,11 @@ import json
 import numpy as np
 import pytest
 
-from common.evaluation import PairMatches
 from learner.cli import main as cli
 from learner.eval.headroom import (
     NONE,
     HeadroomConfig,
     check_headroom,
-    drop_matches,
     headroom_runs,
 )
 from learner.eval.pose import run
@@ -30,49 +29,6 @@ BASE = dict(
     max_image_dim=320,
     progress=False,
 )
-
-
-def _matches(K: int) -> PairMatches:
-    kpts = np.arange(2 * K, dtype=np.float64).reshape(K, 2)
-    return PairMatches(
-        kpts0=kpts,
-        kpts1=kpts + 1,
-        idx0=np.arange(K),
-        idx1=np.arange(K)[::-1].copy(),
-        ratio=np.linspace(0.1, 0.9, K),
-    )
-
-
-def test_drop_matches_by_hand():
-    m = _matches(8)
-    gt = np.array([1, 0, 0, 1, 0, 1, 0, 0], dtype=bool)
-    order = [7, 0, 4, 3, 1, 6, 5, 2]  # false in order: 7 4 1 6 2; true: 0 3 5
-    cases = {
-        (False, 0.0): [0, 1, 2, 3, 4, 5, 6, 7],
-        (False, 0.4): [0, 1, 2, 3, 5, 6],  # 2 of 5 false: 7 and 4
-        (False, 1.0): [0, 3, 5],
-        (True, 0.34): [1, 2, 3, 4, 5, 6, 7],  # 1 of 3 true: 0
-        (True, 1.0): [1, 2, 4, 6, 7],
-    }
-    for (true, fraction), kept in cases.items():
-        out = drop_matches(m, gt, true, fraction, order)
-        np.testing.assert_array_equal(out.idx0, m.idx0[kept])
-        np.testing.assert_array_equal(out.idx1, m.idx1[kept])
-        np.testing.assert_array_equal(out.ratio, m.ratio[kept])
-        assert out.kpts0 is m.kpts0 and out.kpts1 is m.kpts1
-
-
-def test_larger_fractions_remove_what_smaller_ones_did():
-    rng = np.random.default_rng(3)
-    m = _matches(200)
-    gt = rng.random(200) < 0.3
-    order = rng.permutation(200)
-    previous = set(range(200))
-    for fraction in (0.0, 0.1, 0.25, 0.5, 0.9, 1.0):
-        kept = set(drop_matches(m, gt, False, fraction, order).idx0.tolist())
-        assert kept <= previous
-        assert len(kept) == gt.sum() + (~gt).sum() - round(fraction * (~gt).sum())
-        previous = kept
 
 
 @pytest.fixture(scope="module")
@@ -147,7 +103,7 @@ def test_stage_writes_the_comparison_and_checks_its_flags(tmp_path, capsys, eval
     for bad, field in (
         (["--drop-false", "1.5"], "--drop-false"),
         (["--repeats", "0"], "--repeats"),
-        (["--workers", "2"], "--workers"),
+        (["--workers", "-1"], "--workers"),
     ):
         with pytest.raises(SystemExit) as e:
             cli(["headroom", *data, *bad, "--output", str(tmp_path / "x.json")])
@@ -155,3 +111,23 @@ def test_stage_writes_the_comparison_and_checks_its_flags(tmp_path, capsys, eval
         assert field in capsys.readouterr().err
     with pytest.raises(ValueError, match="--drop-true"):
         check_headroom(HeadroomConfig(**BASE, drop_true=(-0.1,)))
+
+
+def test_ray_workers_give_the_same_records(runs, ray_local):
+    cfg = HeadroomConfig(
+        **BASE, drop_false=(0.5, 1.0), drop_true=(1.0,), repeats=2, workers=2
+    )
+    parallel = headroom_runs(cfg)[0]["xfeat"]
+
+    def untimed(by_variant: dict) -> dict:
+        return {
+            name: [
+                {k: v for k, v in r.items() if not k.startswith("time")}
+                for run_ in by_seed
+                for records in run_.values()
+                for r in records
+            ]
+            for name, by_seed in by_variant.items()
+        }
+
+    assert untimed(parallel) == untimed(runs)
