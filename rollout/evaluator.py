@@ -279,8 +279,10 @@ class PairEvaluator:
             for s in seeds:
                 # A removal order per seed: which matches go moves the AUC by
                 # points at small fractions, and the seeds average it with
-                # RANSAC's luck. Within a seed the variants nest.
-                order = np.random.default_rng([s, index]).permutation(len(gt))
+                # RANSAC's luck. Within a seed the variants nest. Its own stream
+                # (the trailing 1): pair_rng(s, index) is RANSAC's.
+                rng = np.random.default_rng([s, index, 1])
+                order = rng.permutation(len(gt))
                 for name, (true, fraction) in variants.items():
                     kept = drop_matches(matches, gt, true, fraction, order)
                     rec = json_record(
