@@ -6,9 +6,10 @@ eval`` does; then each variant removes a share of the pair's matches and runs th
 estimator on the rest: ``--drop-false f`` removes the fraction ``f`` of its false
 matches (squared Sampson error to the ground-truth essential matrix of 1e-6 or
 more, the GT-inlier test of the statistics), ``--drop-true g`` the fraction ``g``
-of its true ones. The removed matches are the first of one random order of the
-pair, the same for every variant, so the variants are nested: a larger fraction
-removes what a smaller one did and more. An oracle that knows the ground truth,
+of its true ones. The removed matches are the first of a random order of the
+pair's matches, one order per seed and the same for every variant. So under a
+seed the variants are nested: a larger fraction removes what a smaller one did
+and more. An oracle that knows the ground truth,
 not something a network could do exactly, it answers "how much cleaner must the
 matches get for the pose to gain this much?" and, with ``--drop-true``, what a
 loss of true matches costs.
