@@ -24,7 +24,7 @@ same records; :meth:`rollout.evaluator.PairEvaluator.evaluate_variants`). Writes
 ``--output`` (JSON, the comparisons) and the markdown table beside it.
 
 Measured on issue 15's held-out scenes with pretrained XFeat (docs/measurements-
-xfeat.md, session 30): +2 AUC@10 points take about 7-10 % fewer false matches at
+xfeat.md, session 30): +2 AUC@10 points take about 7 % fewer false matches at
 the same true ones, while no fine-tuned network lowered the test procedure's
 false matches by more than 3 % (and each lost true ones with them).
 """
