@@ -34,8 +34,7 @@ from common.evaluation import (
     json_record,
     pair_rng,
 )
-from common.geometry import normalize_points
-from common.metrics import gt_inlier_mask, scene_summary
+from common.metrics import pair_gt_inlier_mask, scene_summary
 from common.models.ngransac import NGRansacNet, load_ngransac
 from common.models.registry import build_backbone
 from common.system import resolve_device
@@ -272,9 +271,8 @@ class PairEvaluator:
         for method in self.methods:
             with torch.no_grad():
                 matches = method.match(pair)
-            k0 = normalize_points(matches.kpts0[matches.idx0], pair.K0)  # (K, 2)
-            k1 = normalize_points(matches.kpts1[matches.idx1], pair.K1)
-            gt = gt_inlier_mask(k0, k1, pair.T_0to1)
+            m0, m1 = matches.kpts0[matches.idx0], matches.kpts1[matches.idx1]
+            gt = pair_gt_inlier_mask(pair, m0, m1)  # (K,)
             out[method.label] = {name: [] for name in variants}
             for s in seeds:
                 # A removal order per seed: which matches go moves the AUC by
