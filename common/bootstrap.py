@@ -36,6 +36,7 @@ from common.metrics import (
     auc_yi,
     auc_yi_weighted,
     clean_errors,
+    threshold_key,
 )
 
 
@@ -363,7 +364,7 @@ def auc_differences(
     b = clean_errors(np.ravel(errors_b)).reshape(shape_b)
     stats = {}
     for T in thresholds:
-        key = str(int(T)) if float(T).is_integer() else str(T)
+        key = threshold_key(T)
         for name, of_values, of_counts in (
             ("auc", auc_exact, auc_exact_weighted),
             ("auc_yi", auc_yi, auc_yi_weighted),

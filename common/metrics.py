@@ -91,10 +91,10 @@ def auc_yi(
     for T in thresholds:
         steps = step * np.arange(1, int(round(T / step)) + 1)  # (T / step,)
         if len(e) == 0:
-            out[_key(T)] = 0.0
+            out[threshold_key(T)] = 0.0
             continue
         fractions = (e[None, :] < steps[:, None]).mean(axis=1)
-        out[_key(T)] = float(fractions.mean())
+        out[threshold_key(T)] = float(fractions.mean())
     return out
 
 
@@ -107,7 +107,7 @@ def auc_exact(
     n = len(e)
     out: dict[str, float] = {}
     if n == 0:
-        return {_key(T): 0.0 for T in thresholds}
+        return {threshold_key(T): 0.0 for T in thresholds}
     recall = np.arange(n + 1) / n  # (n + 1,), recall[i] after the i-th error
     x = np.concatenate([[0.0], e])  # (n + 1,)
     for T in thresholds:
@@ -116,7 +116,7 @@ def auc_exact(
         # The curve stays at the recall of the last error below T until T.
         ys = np.concatenate([recall[:last], [recall[last - 1]]])
         area = float(np.sum((xs[1:] - xs[:-1]) * (ys[1:] + ys[:-1]) / 2.0))
-        out[_key(T)] = area / float(T)
+        out[threshold_key(T)] = area / float(T)
     return out
 
 
@@ -164,7 +164,8 @@ def auc_yi_weighted(
     return np.where(total > 0, (w @ share) / np.maximum(total, 1.0), 0.0)
 
 
-def _key(T: float) -> str:
+def threshold_key(T: float) -> str:
+    """The key of threshold ``T`` in the AUC dicts: ``"10"`` for 10, ``"2.5"``."""
     return str(int(T)) if float(T).is_integer() else str(T)
 
 
