@@ -43,14 +43,17 @@ def evaluated():
     return [run(HeadroomConfig(**BASE, seed=s))["pairs"]["temple_ring"] for s in (0, 1)]
 
 
+def _untimed(record: dict) -> dict:
+    """A record without its timings, which differ run to run."""
+    return {k: v for k, v in record.items() if not k.startswith("time")}
+
+
 def test_untouched_matches_give_rfp_evals_records(runs, evaluated):
     for s in (0, 1):
         ours, theirs = runs[NONE][s]["temple_ring"], evaluated[s]
         assert len(ours) == len(theirs) == 4
         for a, b in zip(ours, theirs, strict=True):
-            assert {k: a[k] for k in b if not k.startswith("time")} == {
-                k: b[k] for k in b if not k.startswith("time")
-            }
+            assert _untimed(a) == _untimed(b)
 
 
 def test_removed_counts_follow_the_ground_truth_mask(runs):
@@ -122,7 +125,7 @@ def test_ray_workers_give_the_same_records(runs, ray_local):
     def untimed(by_variant: dict) -> dict:
         return {
             name: [
-                {k: v for k, v in r.items() if not k.startswith("time")}
+                _untimed(r)
                 for run_ in by_seed
                 for records in run_.values()
                 for r in records
